@@ -1,0 +1,83 @@
+"""Domain errors -> HTTP, in one place. Every error body is
+``{"error": {"code", "message", "detail"}}``."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.domain import errors as de
+from app.storage.bundle import BundleError
+
+log = logging.getLogger("credloc.api")
+
+STATUS_BY_ERROR: list[tuple[type[Exception], int]] = [
+    (de.DecompressionBomb, 422),
+    (de.ImageTooLarge, 422),
+    (de.ImageDecodeError, 422),
+    (de.UnknownSession, 404),
+    (de.UnknownTraversal, 404),
+    (de.SessionConflict, 409),
+    (de.InvalidInput, 422),
+    (de.ModelNotReady, 503),
+    (BundleError, 503),
+]
+
+
+class ApiError(Exception):
+    """An error raised at the HTTP edge itself (size, content type, auth)."""
+
+    def __init__(self, status: int, code: str, message: str, detail: Any = None) -> None:
+        super().__init__(message)
+        self.status, self.code, self.message, self.detail = status, code, message, detail
+
+
+def error_body(code: str, message: str, detail: Any = None) -> dict[str, Any]:
+    return {"error": {"code": code, "message": message, "detail": detail}}
+
+
+def _status_for(exc: Exception) -> int:
+    for cls, status in STATUS_BY_ERROR:
+        if isinstance(exc, cls):
+            return status
+    return 500
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def _api(_: Request, exc: ApiError) -> JSONResponse:
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return JSONResponse(error_body(exc.code, exc.message, exc.detail), exc.status, headers)
+
+    @app.exception_handler(de.CredlocError)
+    async def _domain(_: Request, exc: de.CredlocError) -> JSONResponse:
+        return JSONResponse(error_body(exc.code, exc.message, exc.detail), _status_for(exc))
+
+    @app.exception_handler(BundleError)
+    async def _bundle(_: Request, exc: BundleError) -> JSONResponse:
+        return JSONResponse(error_body("map_unavailable", str(exc)), 503)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        detail = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")}
+            for e in exc.errors()
+        ]
+        return JSONResponse(
+            error_body("invalid_parameters", "request parameters are invalid", detail), 422
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        return JSONResponse(error_body(code, str(exc.detail)), exc.status_code)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error")
+        return JSONResponse(error_body("internal_error", "internal error; see the server log"), 500)

@@ -1,0 +1,32 @@
+"""Liveness, readiness and map information."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse
+
+from app.api.deps import RuntimeDep
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz")
+async def healthz() -> dict[str, str]:
+    """Liveness: the process is up."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz")
+async def readyz(request: Request) -> Any:
+    """Readiness: the map is loaded."""
+    ready = getattr(request.app.state, "runtime", None) is not None
+    body = {"status": "ready" if ready else "not_ready", "map": ready}
+    return JSONResponse(body, status_code=200 if ready else 503)
+
+
+@router.get("/v1/map")
+async def map_info(runtime: RuntimeDep) -> dict[str, Any]:
+    """The served map: traversals, conditions, feature preset, origin."""
+    return runtime.map_info()

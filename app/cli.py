@@ -1,0 +1,208 @@
+"""The command line: ``credloc <command>``. Run ``credloc --help`` for the list."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("credloc.cli")
+
+
+def _csv_list(text: str) -> list[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError("expected a comma-separated list")
+    return items
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    parts = [float(p) for p in text.split(",")]
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError("origin is LAT,LON[,ALT]")
+    return (parts[0], parts[1], parts[2] if len(parts) == 3 else 0.0)
+
+
+def _print_json(obj: Any) -> None:
+    json.dump(obj, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+
+
+# -- commands -------------------------------------------------------------------------
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from app.sim.presets import simulate_bundle
+
+    t0 = time.perf_counter()
+    bundle = simulate_bundle(
+        args.preset, Path(args.bundle), seed=args.seed, overwrite=args.overwrite, workers=args.workers
+    )
+    n = sum(t.n_images for t in bundle.manifest.traversals)
+    print(f"simulated {n} images in {len(bundle.manifest.traversals)} traversals "
+          f"into {args.bundle} in {time.perf_counter() - t0:.1f} s")  # fmt: skip
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from app.storage.importers import import_csv, import_gardens_point
+
+    if args.layout == "csv":
+        bundle = import_csv(
+            args.src,
+            args.bundle,
+            origin=args.origin,
+            condition=args.condition,
+            query_traversals=args.queries or (),
+            nominal_speed=args.nominal_speed,
+            overwrite=args.overwrite,
+        )
+    else:
+        bundle = import_gardens_point(args.src, args.bundle, overwrite=args.overwrite)
+    for t in bundle.manifest.traversals:
+        print(f"{t.name}: {t.n_images} images ({t.condition}, {t.role})")
+    return 0
+
+
+def cmd_build_map(args: argparse.Namespace) -> int:
+    from app.services.mapbuild import build_map
+
+    build_map(Path(args.bundle), preset=args.preset, progress=not args.quiet)
+    return 0
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    from app.services.localization import Localizer, result_to_dict
+    from app.storage.bundle import open_bundle
+
+    localizer = Localizer.from_bundle(open_bundle(args.bundle, require=("features", "index")))
+    result = localizer.localize_bytes(Path(args.image).read_bytes())
+    out = result_to_dict(result)
+    if args.json:
+        _print_json(out)
+    else:
+        print(f"{out['status']}: {out.get('position')} n_kpm={out.get('n_kpm')}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.what == "retrieval":
+        from app.services.eval_retrieval import evaluate_retrieval
+
+        report = evaluate_retrieval(Path(args.bundle), args.queries, mode=args.mode, n=args.top_n)
+    else:
+        raise SystemExit(f"evaluate {args.what}: not available in this build")
+    _print_json(report) if args.json else print(json.dumps(report, indent=1))
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.config import Settings
+    from app.main import create_app
+
+    settings = Settings()
+    if settings.is_default_map:
+        ensure_demo_map(settings.map_dir)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=settings.log_level)
+    return 0
+
+
+def ensure_demo_map(map_dir: Path) -> None:
+    """Build the built-in demo map (simulated) when it is not there yet."""
+    from app.storage.bundle import BundleError, open_bundle
+
+    try:
+        open_bundle(map_dir)
+        return
+    except BundleError:
+        pass
+    from app.sim.presets import simulate_bundle
+
+    log.warning("no demo map at %s: simulating one (takes about a minute)", map_dir)
+    simulate_bundle("demo", map_dir, seed=0, overwrite=True)
+
+
+# -- parser ---------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="credloc", description=__doc__)
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="write a simulated multi-traversal map bundle")
+    s.add_argument("bundle")
+    s.add_argument("--preset", default="demo")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("import", help="import traversals (images + positions) into a bundle")
+    s.add_argument("layout", choices=["csv", "gardens-point"])
+    s.add_argument("src")
+    s.add_argument("bundle")
+    s.add_argument("--origin", type=_origin, help="LAT,LON[,ALT] of the local frame (csv)")
+    s.add_argument("--condition", help="condition label when the CSV has none (csv)")
+    s.add_argument("--queries", type=_csv_list, help="traversals to mark as query-only (csv)")
+    s.add_argument("--nominal-speed", type=float, default=1.0, help="m/s for missing timestamps")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_import)
+
+    s = sub.add_parser("build-map", help="extract features, learn the vocabulary, build indexes")
+    s.add_argument("bundle")
+    s.add_argument("--preset", default=None, help="feature preset (default: the bundle's or xfeat-1024)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_build_map)
+
+    s = sub.add_parser("localize", help="localize one image against a built map")
+    s.add_argument("bundle")
+    s.add_argument("image")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_localize)
+
+    s = sub.add_parser("evaluate", help="evaluate retrieval, calibration or filters")
+    s.add_argument("what", choices=["retrieval", "calibration", "filters"])
+    s.add_argument("bundle")
+    s.add_argument("--queries", type=_csv_list, required=True)
+    s.add_argument("--mode", choices=["per-traversal", "pooled"], default="per-traversal")
+    s.add_argument("--top-n", type=int, default=3)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("serve", help="serve the REST API (CREDLOC_MAP_DIR, default: demo map)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.set_defaults(func=cmd_serve)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # one clear line for expected failures, trace with -v
+        from app.domain.errors import CredlocError
+        from app.storage.bundle import BundleError
+        from app.storage.importers import ImportErrorDetail
+        from app.storage.tables import TableError
+
+        if isinstance(exc, CredlocError | BundleError | ImportErrorDetail | TableError) and not args.verbose:
+            print(f"credloc {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,73 @@
+"""Settings: one ``Settings`` object read from ``CREDLOC_*`` environment variables.
+
+Nested groups use ``__``: ``CREDLOC_LIMITS__MAX_UPLOAD_BYTES=10000000``. Only this
+module, ``main.py``, ``cli.py`` and ``api/`` see Settings; services and the domain get
+plain arguments.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import BaseModel, Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_MAP_DIR = REPO_ROOT / "models" / "demo"
+
+
+class LimitSettings(BaseModel):
+    max_upload_bytes: int = Field(15 * 1024 * 1024, gt=0, description="413 above this")
+    max_pixels: int = Field(40_000_000, gt=0, description="422 above this many pixels")
+    max_side: int = Field(12_000, gt=0, description="422 when either side exceeds this")
+    content_types: tuple[str, ...] = (
+        "image/jpeg",
+        "image/png",
+        "image/webp",
+        "image/bmp",
+        "image/tiff",
+        "application/octet-stream",
+    )
+
+
+class LocalizerSettings(BaseModel):
+    top_n: int = Field(3, ge=1, le=50, description="candidates per traversal")
+    mode: str = Field("per-traversal", pattern="^(per-traversal|pooled)$")
+    query_keypoints: int | None = Field(None, ge=64, le=8192)
+    min_inliers: int | None = Field(None, ge=0, description="None: the preset's default")
+
+
+class FilterSettings(BaseModel):
+    chi2_level: float = Field(0.99, gt=0.0, lt=1.0)
+    reject_outliers: bool = False
+    gsf_components: int = Field(2, ge=1, le=16)
+
+
+class SessionSettings(BaseModel):
+    ttl_seconds: float = Field(3600.0, gt=0)
+    ws_queue: int = Field(8, ge=1, le=1024, description="frames buffered per WebSocket")
+    lock_timeout_s: float = Field(10.0, gt=0)
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CREDLOC_", env_nested_delimiter="__")
+
+    map_dir: Path = DEFAULT_MAP_DIR
+    session_store: str = Field("memory", description="'memory' or a redis:// URL")
+    admin_token: SecretStr | None = None
+    error_model_version: str | None = Field(None, description="None: the bundle's CURRENT")
+    log_level: str = "info"
+    limits: LimitSettings = LimitSettings()
+    localizer: LocalizerSettings = LocalizerSettings()
+    filter: FilterSettings = FilterSettings()
+    sessions: SessionSettings = SessionSettings()
+
+    @property
+    def is_default_map(self) -> bool:
+        return self.map_dir.resolve() == DEFAULT_MAP_DIR.resolve()
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

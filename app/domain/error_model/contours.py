@@ -1,0 +1,101 @@
+"""Highest-density regions (HDR) of Gaussian mixtures.
+
+The region holding probability c is ``{x : p(x) >= t_c}``; ``t_c`` is the
+(1 - c)-quantile of ``log p(X)`` for ``X ~ p``, found by Monte Carlo with a fixed
+seed. Membership is then one density evaluation per point. For a single Gaussian the
+region is the chi-square ellipse, which the tests use as the oracle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.special import logsumexp
+
+from app.domain.types import FloatArray, GaussianMixture
+
+DEFAULT_HDR_SAMPLES = 20_000
+
+
+def component_logpdf(mixture: GaussianMixture, points: FloatArray) -> FloatArray:
+    """log N(points; mu_k, Sigma_k) for every component: (m, k) for points (m, n)."""
+    pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    n = mixture.dim
+    chol = np.linalg.cholesky(mixture.covs)  # (k, n, n)
+    diff = pts[None, :, :] - mixture.means[:, None, :]  # (k, m, n)
+    sol = np.linalg.solve(chol, np.swapaxes(diff, 1, 2))  # (k, n, m)
+    maha = np.sum(sol * sol, axis=1)  # (k, m)
+    log_det = 2.0 * np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2)), axis=1)  # (k,)
+    out = -0.5 * (maha + log_det[:, None] + n * np.log(2.0 * np.pi))
+    return np.asarray(out.T)
+
+
+def mixture_logpdf(mixture: GaussianMixture, points: FloatArray) -> FloatArray:
+    """log p(points) of the mixture: (m,) for points (m, n)."""
+    with np.errstate(divide="ignore"):
+        log_w = np.log(mixture.weights)
+    return np.asarray(logsumexp(component_logpdf(mixture, points) + log_w[None, :], axis=1))
+
+
+def sample_mixture(mixture: GaussianMixture, n: int, rng: np.random.Generator) -> FloatArray:
+    """n draws (n, dim) from the mixture."""
+    counts = rng.multinomial(n, mixture.weights)
+    chol = np.linalg.cholesky(mixture.covs)
+    parts = [
+        mixture.means[k] + rng.standard_normal((c, mixture.dim)) @ chol[k].T
+        for k, c in enumerate(counts)
+        if c > 0
+    ]
+    return np.concatenate(parts, axis=0)
+
+
+def sample_log_density(
+    mixture: GaussianMixture, n_samples: int = DEFAULT_HDR_SAMPLES, seed: int = 0
+) -> FloatArray:
+    """Sorted log p(X) of n_samples draws X ~ mixture (ascending)."""
+    rng = np.random.default_rng(seed)
+    return np.sort(mixture_logpdf(mixture, sample_mixture(mixture, n_samples, rng)))
+
+
+def hdr_log_thresholds(
+    mixture: GaussianMixture,
+    levels: Sequence[float] | FloatArray,
+    n_samples: int = DEFAULT_HDR_SAMPLES,
+    seed: int = 0,
+) -> FloatArray:
+    """Log-density thresholds t_c with P(log p(X) >= t_c) = c, one per level.
+
+    Parameters
+    ----------
+    mixture : GaussianMixture
+    levels : (L,) probabilities in (0, 1)
+    n_samples, seed : Monte Carlo size and seed (fixed so results are reproducible)
+    """
+    lv = np.asarray(levels, dtype=np.float64)
+    if np.any((lv <= 0.0) | (lv >= 1.0)):
+        raise ValueError("HDR levels must lie in (0, 1)")
+    logp = sample_log_density(mixture, n_samples, seed)
+    return np.asarray(np.quantile(logp, 1.0 - lv))
+
+
+def in_hdr(mixture: GaussianMixture, points: FloatArray, log_threshold: float) -> FloatArray:
+    """Boolean (m,): whether each point lies in the region {log p >= log_threshold}."""
+    return np.asarray(mixture_logpdf(mixture, points) >= log_threshold)
+
+
+def hdr_level_of(
+    mixture: GaussianMixture,
+    points: FloatArray,
+    n_samples: int = DEFAULT_HDR_SAMPLES,
+    seed: int = 0,
+) -> FloatArray:
+    """Smallest c whose HDR contains each point: P(p(X) >= p(x)), shape (m,).
+
+    A point is inside the level-c region exactly when this value is <= c, so one call
+    scores every confidence level at once (used by calibration and credibility).
+    """
+    logp = sample_log_density(mixture, n_samples, seed)
+    lp = mixture_logpdf(mixture, points)
+    below = np.searchsorted(logp, lp, side="left")  # samples with log p < log p(x)
+    return np.asarray(1.0 - below / logp.shape[0])

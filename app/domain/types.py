@@ -1,0 +1,216 @@
+"""Typed domain objects shared by every layer.
+
+Frozen dataclasses that check their shapes on construction; pydantic lives only at
+the HTTP edge. Arrays are numpy float64 unless stated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def _as_float(a: Any, name: str) -> FloatArray:
+    arr = np.asarray(a, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} has non-finite values")
+    return arr
+
+
+def _check_cov(cov: FloatArray, n: int, name: str = "cov") -> None:
+    if cov.shape != (n, n):
+        raise ValueError(f"{name} must be ({n}, {n}), got {cov.shape}")
+    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-9):
+        raise ValueError(f"{name} must be symmetric")
+
+
+@dataclass(frozen=True, slots=True)
+class Gaussian:
+    """Multivariate normal: mean (n,), cov (n, n) symmetric PSD."""
+
+    mean: FloatArray
+    cov: FloatArray
+
+    def __post_init__(self) -> None:
+        mean = _as_float(self.mean, "mean").reshape(-1)
+        cov = _as_float(self.cov, "cov")
+        _check_cov(cov, mean.shape[0])
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "cov", cov)
+
+    @property
+    def dim(self) -> int:
+        return int(self.mean.shape[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mean": self.mean.tolist(), "cov": self.cov.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Gaussian:
+        return cls(np.asarray(d["mean"]), np.asarray(d["cov"]))
+
+
+@dataclass(frozen=True, slots=True)
+class GaussianMixture:
+    """Weighted sum of Gaussians: weights (k,) summing to 1, means (k, n), covs (k, n, n)."""
+
+    weights: FloatArray
+    means: FloatArray
+    covs: FloatArray
+
+    def __post_init__(self) -> None:
+        w = _as_float(self.weights, "weights").reshape(-1)
+        means = _as_float(self.means, "means")
+        covs = _as_float(self.covs, "covs")
+        if means.ndim != 2 or means.shape[0] != w.shape[0]:
+            raise ValueError(f"means must be (k, n) with k={w.shape[0]}, got {means.shape}")
+        k, n = means.shape
+        if covs.shape != (k, n, n):
+            raise ValueError(f"covs must be ({k}, {n}, {n}), got {covs.shape}")
+        if np.any(w < 0) or not np.isclose(w.sum(), 1.0, atol=1e-6):
+            raise ValueError(f"weights must be non-negative and sum to 1, got {w.sum():.6g}")
+        for i in range(k):
+            _check_cov(covs[i], n, f"covs[{i}]")
+        object.__setattr__(self, "weights", w / w.sum())
+        object.__setattr__(self, "means", means)
+        object.__setattr__(self, "covs", covs)
+
+    @property
+    def n_components(self) -> int:
+        return int(self.weights.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.means.shape[1])
+
+    def components(self) -> list[tuple[float, Gaussian]]:
+        return [
+            (float(w), Gaussian(m, c))
+            for w, m, c in zip(self.weights, self.means, self.covs, strict=True)
+        ]
+
+    def moment_matched(self) -> Gaussian:
+        """The single Gaussian with the mixture's mean and covariance."""
+        mean = self.weights @ self.means
+        d = self.means - mean
+        cov = np.einsum("k,kij->ij", self.weights, self.covs) + np.einsum(
+            "k,ki,kj->ij", self.weights, d, d
+        )
+        return Gaussian(mean, 0.5 * (cov + cov.T))
+
+    @classmethod
+    def single(cls, g: Gaussian) -> GaussianMixture:
+        return cls(np.ones(1), g.mean[None, :], g.cov[None, :, :])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "weights": self.weights.tolist(),
+            "means": self.means.tolist(),
+            "covs": self.covs.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GaussianMixture:
+        return cls(np.asarray(d["weights"]), np.asarray(d["means"]), np.asarray(d["covs"]))
+
+
+@dataclass(frozen=True, slots=True)
+class Pose2:
+    """Planar pose in the map frame: metres and radians (counter-clockwise from +x / east)."""
+
+    x: float
+    y: float
+    heading: float
+
+    @property
+    def xy(self) -> FloatArray:
+        return np.array([self.x, self.y], dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class RetrievalHit:
+    """One candidate from global-descriptor search."""
+
+    traversal: str
+    index: int  # row in the traversal's image table
+    image_id: str
+    score: float  # inner product of L2-normalised descriptors
+
+
+@dataclass(frozen=True, slots=True)
+class VerifiedCandidate:
+    """A candidate after keypoint matching and geometric verification."""
+
+    traversal: str
+    index: int
+    image_id: str
+    pose: Pose2
+    n_putative: int
+    n_kpm: int  # geometric inliers
+    retrieval_score: float
+
+
+@dataclass(frozen=True, slots=True)
+class LocalizationResult:
+    """The measurement: the best verified map image, or an explicit no-fix.
+
+    ``winner`` is None exactly when ``status == "no_fix"``; ``reason`` says why.
+    ``timings_ms`` maps stage name (decode, extract, retrieve, match, verify) to ms.
+    """
+
+    status: str  # "ok" | "no_fix"
+    winner: VerifiedCandidate | None
+    candidates: tuple[VerifiedCandidate, ...]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    reason: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.status not in ("ok", "no_fix"):
+            raise ValueError(f"status must be 'ok' or 'no_fix', got {self.status!r}")
+        if (self.status == "ok") != (self.winner is not None):
+            raise ValueError("winner must be set exactly when status is 'ok'")
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """A position fix with its error distribution, ready for a filter.
+
+    The model is ``position = true_xy + error``: ``error`` (2-D, map frame, mean usually
+    zero) is what an SPF uses as ``R``; ``error_mixture`` (map frame, means may be
+    non-zero) is what a GSF uses. ``source`` records provenance (error-model version,
+    traversal, bin, n_kpm) for the filter's update record.
+    """
+
+    timestamp: float
+    position: FloatArray  # (2,)
+    error: Gaussian
+    error_mixture: GaussianMixture | None = None
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        p = _as_float(self.position, "position").reshape(-1)
+        if p.shape != (2,):
+            raise ValueError(f"position must be (2,), got {p.shape}")
+        if self.error.dim != 2:
+            raise ValueError("measurement error must be 2-D")
+        if self.error_mixture is not None and self.error_mixture.dim != 2:
+            raise ValueError("measurement error mixture must be 2-D")
+        if not np.isfinite(self.timestamp):
+            raise ValueError("timestamp must be finite")
+        object.__setattr__(self, "position", p)
+
+
+def wrap_angle(a: npt.ArrayLike) -> Any:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def rotation(theta: float) -> FloatArray:
+    """2-D rotation matrix R(theta): ego -> map for a vehicle with heading theta."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]], dtype=np.float64)
