@@ -1,0 +1,21 @@
+# credloc service image: CPU torch, non-root user, health check.
+# Build from the repository root:  docker build -f docker/Dockerfile -t credloc .
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
+    CREDLOC_MAP_DIR=/data/map
+RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 curl \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /srv/credloc
+COPY requirements.lock pyproject.toml README.md ./
+# the CPU wheel index keeps pip from resolving torch to a CUDA build
+RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.lock
+COPY app ./app
+RUN pip install --no-deps . && useradd --create-home --uid 10001 credloc
+USER credloc
+
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
+    CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
+CMD ["credloc", "serve", "--host", "0.0.0.0", "--port", "8000"]

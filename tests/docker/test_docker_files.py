@@ -1,0 +1,47 @@
+"""The Docker files cannot be built here (no engine); check what can be checked."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import yaml
+
+DOCKER = Path(__file__).resolve().parents[2] / "docker"
+
+
+def _instructions() -> list[tuple[str, str]]:
+    text = (DOCKER / "Dockerfile").read_text().replace("\\\n", " ")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    return [(ln.split(None, 1)[0].upper(), ln.split(None, 1)[1] if " " in ln else "") for ln in lines]
+
+
+def test_dockerfile_is_well_formed() -> None:
+    known = {"FROM", "ENV", "RUN", "WORKDIR", "COPY", "USER", "EXPOSE", "HEALTHCHECK", "CMD", "ARG"}
+    ins = _instructions()
+    assert ins[0][0] == "FROM"
+    assert all(op in known for op, _ in ins), [op for op, _ in ins if op not in known]
+    ops = dict(ins)
+    assert ops["USER"] not in ("root", "0"), "the service must not run as root"
+    assert "/healthz" in ops["HEALTHCHECK"]
+    assert '"serve"' in ops["CMD"]
+
+
+def test_dockerfile_installs_the_pinned_cpu_torch() -> None:
+    lock = (DOCKER.parent / "requirements.lock").read_text()
+    assert re.search(r"^torch==2\.13\.0$", lock, re.M)
+    assert "requirements.lock" in (DOCKER / "Dockerfile").read_text()
+    assert "torchvision" not in lock
+
+
+def test_compose_has_two_replicas_redis_and_the_map_volume() -> None:
+    spec = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    services = spec["services"]
+    replicas = [s for name, s in services.items() if name.startswith("credloc")]
+    assert len(replicas) == 2 and "redis" in services
+    for s in replicas:
+        env = s["environment"]
+        assert env["CREDLOC_SESSION_STORE"].startswith("redis://redis:")
+        assert any(v.endswith(":/data/map") for v in s["volumes"])
+        assert env["CREDLOC_MAP_DIR"] == "/data/map"
+        assert s["depends_on"]["redis"]["condition"] == "service_healthy"
