@@ -1,0 +1,88 @@
+"""Prometheus metrics: one registry per app (tests build many apps in one process)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Awaitable, Callable, Mapping
+
+from fastapi import FastAPI, Request, Response
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+STAGES = ("decode", "extract", "retrieve", "match", "verify", "uncertainty", "filter")
+_LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1, 2.5, 5)
+_NKPM_BUCKETS = (5, 10, 15, 20, 30, 50, 75, 100, 150, 200, 300, 400, 600, 800, 1000)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter(
+            "credloc_requests_total", "HTTP requests", ["route", "method", "status"], registry=r
+        )
+        self.latency = Histogram(
+            "credloc_request_seconds",
+            "HTTP latency by route",
+            ["route"],
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.stage = Histogram(
+            "credloc_stage_seconds",
+            "pipeline stage latency",
+            ["stage"],
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.n_kpm = Histogram(
+            "credloc_n_kpm",
+            "verified keypoint matches of the winning candidate",
+            buckets=_NKPM_BUCKETS,
+            registry=r,
+        )
+        self.localizations = Counter(
+            "credloc_localizations_total",
+            "localization outcomes (ok / no_fix)",
+            ["status"],
+            registry=r,
+        )
+        self.sessions = Gauge("credloc_live_sessions", "sessions in the session store", registry=r)
+        self.ws_overflow = Counter(
+            "credloc_ws_overflow_total",
+            "WebSocket frames refused because the queue was full",
+            registry=r,
+        )
+
+    def observe_stages(self, timings_ms: Mapping[str, float]) -> None:
+        for stage, ms in timings_ms.items():
+            if stage in STAGES:
+                self.stage.labels(stage).observe(ms / 1000.0)
+
+    def observe_localization(self, status: str, n_kpm: int | None) -> None:
+        self.localizations.labels(status).inc()
+        if n_kpm is not None:
+            self.n_kpm.observe(n_kpm)
+
+    def render(self, live_sessions: int | None) -> Response:
+        if live_sessions is not None:
+            self.sessions.set(live_sessions)
+        return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+def install_metrics(app: FastAPI, metrics: Metrics) -> None:
+    @app.middleware("http")
+    async def _measure(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
+        t0 = time.perf_counter()
+        status = 500
+        try:
+            response = await call_next(request)
+            status = response.status_code
+            return response
+        finally:
+            route = request.scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            metrics.requests.labels(path, request.method, str(status)).inc()
+            metrics.latency.labels(path).observe(time.perf_counter() - t0)
