@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.domain import errors as de
+from app.domain.filters.config import FilterStateError
 from app.storage.bundle import BundleError
 
 log = logging.getLogger("credloc.api")
@@ -24,6 +25,7 @@ STATUS_BY_ERROR: list[tuple[type[Exception], int]] = [
     (de.UnknownTraversal, 404),
     (de.SessionConflict, 409),
     (de.InvalidInput, 422),
+    (FilterStateError, 422),
     (de.ModelNotReady, 503),
     (BundleError, 503),
 ]

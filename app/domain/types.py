@@ -76,7 +76,11 @@ class GaussianMixture:
             raise ValueError(f"weights must be non-negative and sum to 1, got {w.sum():.6g}")
         for i in range(k):
             _check_cov(covs[i], n, f"covs[{i}]")
-        object.__setattr__(self, "weights", w / w.sum())
+        # renormalise only real drift: dividing by a sum that is 1 within round-off would
+        # move weights by an ulp and break exact (JSON) round trips of stored beliefs
+        if abs(w.sum() - 1.0) > 1e-12:
+            w = w / w.sum()
+        object.__setattr__(self, "weights", w)
         object.__setattr__(self, "means", means)
         object.__setattr__(self, "covs", covs)
 

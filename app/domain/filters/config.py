@@ -1,0 +1,137 @@
+"""Filter configuration: plain frozen dataclasses the services build from Settings.
+
+Everything a stored session needs to continue is here, so a configuration round-trips
+through a JSON-compatible dict (``to_dict`` / ``from_dict``) next to the belief.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from app.domain.errors import CredlocError
+from app.domain.filters.motion import PROCESS_NOISE_PRESETS, ProcessNoise
+
+
+class FilterStateError(CredlocError, ValueError):
+    """A filter state or configuration dict that is broken, foreign or from a newer version."""
+
+    code = "filter_state_error"
+
+
+@dataclass(frozen=True, slots=True)
+class InitialPrior:
+    """Prior on what a single position fix does not observe.
+
+    The heading comes from the matched map image (``heading_std`` says how much the
+    query may differ from it); speed and yaw rate are unknown, hence wide.
+    """
+
+    heading_std: float = 0.3
+    speed_mean: float = 0.0
+    speed_std: float = 10.0
+    yaw_rate_mean: float = 0.0
+    yaw_rate_std: float = 0.2
+
+    def __post_init__(self) -> None:
+        _check_positive(self, ("heading_std", "speed_std", "yaw_rate_std"))
+
+
+@dataclass(frozen=True, slots=True)
+class SpfConfig:
+    """Sigma-point filter settings.
+
+    ``alpha=1, beta=2, kappa=0`` keeps every covariance weight non-negative (the
+    predicted covariance is PSD by construction and the circular heading mean is a
+    proper weighted mean); the sigma points then sit at ``sqrt(5)`` sigma.
+    ``gate_level`` is the chi-square level of the NIS test; with ``reject_outliers`` a
+    failing fix leaves the belief at its prior. ``min_eigenvalue`` floors P.
+    """
+
+    noise: ProcessNoise = field(default_factory=ProcessNoise)
+    prior: InitialPrior = field(default_factory=InitialPrior)
+    alpha: float = 1.0
+    beta: float = 2.0
+    kappa: float = 0.0
+    gate_level: float = 0.99
+    reject_outliers: bool = False
+    min_eigenvalue: float = 1e-9
+
+    def __post_init__(self) -> None:
+        _check_positive(self, ("alpha", "min_eigenvalue"))
+        if not 0.0 < self.gate_level < 1.0:
+            raise ValueError(f"gate_level must lie in (0, 1), got {self.gate_level!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SpfConfig:
+        return _from_dict(cls, d)
+
+
+@dataclass(frozen=True, slots=True)
+class GsfConfig:
+    """Gaussian-sum filter settings: the per-mixand SPF plus pruning and reduction."""
+
+    spf: SpfConfig = field(default_factory=SpfConfig)
+    max_components: int = 2
+    prune_threshold: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if int(self.max_components) != self.max_components or self.max_components < 1:
+            raise ValueError(f"max_components must be an int >= 1, got {self.max_components!r}")
+        if not 0.0 <= self.prune_threshold < 1.0:
+            raise ValueError(f"prune_threshold must lie in [0, 1), got {self.prune_threshold!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GsfConfig:
+        return _from_dict(cls, d)
+
+
+_NESTED: dict[str, type] = {"noise": ProcessNoise, "prior": InitialPrior, "spf": SpfConfig}
+
+
+def _check_positive(obj: object, names: tuple[str, ...]) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not (math.isfinite(value) and value > 0.0):
+            raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+
+
+def _to_dict(obj: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        out[f.name] = _to_dict(value) if f.name in _NESTED else value
+    return out
+
+
+def _from_dict(cls: type, d: Any) -> Any:
+    if not isinstance(d, dict):
+        raise FilterStateError(f"{cls.__name__} must be a dict, got {type(d).__name__}")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise FilterStateError(f"{cls.__name__} has unknown keys {unknown}")
+    kwargs = {k: _from_dict(_NESTED[k], v) if k in _NESTED else v for k, v in d.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise FilterStateError(f"broken {cls.__name__}: {e}") from e
+
+
+FILTER_PRESETS: dict[str, SpfConfig] = {
+    "car": SpfConfig(
+        noise=PROCESS_NOISE_PRESETS["car"],
+        prior=InitialPrior(heading_std=0.3, speed_mean=10.0, speed_std=5.0, yaw_rate_std=0.2),
+    ),
+    "pedestrian": SpfConfig(
+        noise=PROCESS_NOISE_PRESETS["pedestrian"],
+        prior=InitialPrior(heading_std=0.6, speed_mean=1.3, speed_std=1.0, yaw_rate_std=0.5),
+    ),
+}

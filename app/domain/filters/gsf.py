@@ -1,0 +1,151 @@
+"""Gaussian-sum filter (GSF): a weighted bank of sigma-point mixands.
+
+Every mixand is predicted and corrected by the same ``SigmaPointFilter`` (no UKF code
+here). The measurement error is a mixture ``sum_l gamma_l N(mu_l, Sigma_l)`` in the map
+frame, so component l says ``z - mu_l`` measures h(x) with noise ``Sigma_l``. The
+update forms every (state mixand j, measurement component l) pair with weight
+``w_bar_j gamma_l N(z - mu_l; z_hat_j, S_jl)``, normalises in log space, prunes and
+reduces with Runnalls' method.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from app.domain.filters.config import GsfConfig
+from app.domain.filters.integrity import gate, innovation_stats
+from app.domain.filters.motion import (
+    Odometry,
+    position_of,
+    select_states,
+    state_mean,
+    state_residual,
+)
+from app.domain.filters.reduction import moment_match, prune, reduce_mixture
+from app.domain.filters.spf import MeasurementFn, SigmaPointFilter, time_step
+from app.domain.filters.state import GsfBelief, Update
+from app.domain.types import FloatArray, GaussianMixture, Measurement
+
+
+class GaussianSumFilter:
+    """GSF over s = [x, y, theta, v, theta_dot]; orchestrates a shared SPF per mixand."""
+
+    def __init__(self, config: GsfConfig | None = None, spf: SigmaPointFilter | None = None):
+        self.config = config if config is not None else GsfConfig()
+        self.spf = spf if spf is not None else SigmaPointFilter(self.config.spf)
+
+    def initialize(self, measurement: Measurement, heading: float) -> GsfBelief:
+        """One mixand per error component (position z - mu_l, cov Sigma_l), then reduced."""
+        mix = error_mixture_of(measurement)
+        moments = [
+            self.spf.initial_moments(measurement.position - mix.means[i], mix.covs[i], heading)
+            for i in range(mix.n_components)
+        ]
+        means = np.stack([x for x, _ in moments])
+        covs = np.stack([P for _, P in moments])
+        w, x, P = self._condense(mix.weights, means, covs)
+        return GsfBelief(GaussianMixture(w, x, P), measurement.timestamp)
+
+    def predict(self, belief: GsfBelief, timestamp: float) -> GsfBelief:
+        """Every mixand predicted to ``timestamp``; the weights are unchanged."""
+        dt = time_step(belief.timestamp, timestamp)
+        if dt == 0.0:
+            return belief
+        m = belief.mixture
+        moments = [
+            self.spf.predict_moments(m.means[j], m.covs[j], dt) for j in range(m.n_components)
+        ]
+        means = np.stack([x for x, _ in moments])
+        covs = np.stack([P for _, P in moments])
+        return GsfBelief(GaussianMixture(m.weights, means, covs), timestamp)
+
+    def update(self, belief: GsfBelief, measurement: Measurement) -> Update:
+        """Predict to the fix's time, then the (mixand x error component) update."""
+        prior = self.predict(belief, measurement.timestamp)
+        mix = error_mixture_of(measurement)
+        zs = measurement.position[None, :] - mix.means
+        return self._update_bank(prior, zs, mix.covs, mix.weights, position_of, measurement.source)
+
+    def update_odometry(self, belief: GsfBelief, odometry: Odometry) -> Update:
+        """Predict to the reading's time, then correct every mixand with speed / yaw rate."""
+        prior = self.predict(belief, odometry.timestamp)
+        hx = select_states(odometry.indices)
+        zs, Rs = odometry.z()[None], odometry.R()[None]
+        return self._update_bank(prior, zs, Rs, np.ones(1), hx, {"kind": "odometry"})
+
+    def _update_bank(
+        self,
+        prior: GsfBelief,
+        zs: FloatArray,
+        Rs: FloatArray,
+        gammas: FloatArray,
+        hx: MeasurementFn,
+        source: dict[str, Any],
+    ) -> Update:
+        m = prior.mixture
+        pairs = [self.spf.correct(m.means[j], m.covs[j], zs, Rs, hx) for j in range(m.n_components)]
+        means = np.concatenate([c.means for c in pairs])
+        covs = np.concatenate([c.covs for c in pairs])
+        ys = np.concatenate([c.innovations for c in pairs])  # (J * L, k), j-major
+        Ss = np.concatenate([c.S for c in pairs])
+        with np.errstate(divide="ignore"):
+            log_prior = (np.log(m.weights)[:, None] + np.log(gammas)[None, :]).reshape(-1)
+        log_w = log_prior + np.concatenate([c.log_likelihood for c in pairs])
+        log_evidence = _log_sum_exp(log_w)
+        y, S, nis = _matched_innovation(np.exp(log_prior - _log_sum_exp(log_prior)), ys, Ss)
+        cfg = self.config.spf
+        threshold, passed, rejected = gate(nis, ys.shape[1], cfg.gate_level, cfg.reject_outliers)
+        posterior = prior
+        if not rejected:
+            w, x, P = self._condense(np.exp(log_w - log_evidence), means, covs)
+            posterior = GsfBelief(GaussianMixture(w, x, P), prior.timestamp)
+        return Update(
+            posterior=posterior,
+            prior=prior,
+            innovation=y,
+            S=S,
+            nis=nis,
+            chi2_threshold=threshold,
+            passed=passed,
+            rejected=rejected,
+            source=dict(source),
+            log_likelihood=log_evidence,
+            pair_nis=np.concatenate([c.nis for c in pairs]),
+        )
+
+    def _condense(
+        self, weights: FloatArray, means: FloatArray, covs: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        w, x, P = prune(weights, means, covs, self.config.prune_threshold)
+        w, x, P = reduce_mixture(
+            w, x, P, self.config.max_components, residual=state_residual, mean=state_mean
+        )
+        return w / w.sum(), x, P
+
+
+def error_mixture_of(measurement: Measurement) -> GaussianMixture:
+    """The fix's error mixture, or its single Gaussian error as a one-component mixture."""
+    if measurement.error_mixture is not None:
+        return measurement.error_mixture
+    return GaussianMixture.single(measurement.error)
+
+
+def _log_sum_exp(a: FloatArray) -> float:
+    top = float(np.max(a))
+    return top + float(np.log(np.sum(np.exp(a - top))))
+
+
+def _matched_innovation(
+    weights: FloatArray, ys: FloatArray, Ss: FloatArray
+) -> tuple[FloatArray, FloatArray, float]:
+    """Moment-matched innovation of the predictive measurement mixture, and its NIS.
+
+    With pair predictive weights ``w_bar_j gamma_l``, the predicted measurement is the
+    mixture of ``N(z - y_jl, S_jl)``, so the matched innovation is ``sum w y_jl`` with
+    covariance ``sum w (S_jl + (y_jl - y)(y_jl - y)^T)``.
+    """
+    y, S = moment_match(weights, ys, Ss)
+    nis, _ = innovation_stats(y[None], S[None])
+    return y, S, float(nis[0])

@@ -1,0 +1,298 @@
+"""Sigma-point (unscented) filter on the CTRV state, built on filterpy's UKF.
+
+One ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints`` is built per filter
+configuration and reused for every session: each call loads the belief's x / P into
+it, runs filterpy's predict or update, and reads the result back into a new,
+immutable belief. The heading wraps in the residual, the mean and the state addition;
+P is re-symmetrised and floored after every step.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from app.domain.filters.config import SpfConfig
+from app.domain.filters.integrity import gate, innovation_stats
+from app.domain.filters.motion import (
+    HEADING,
+    SPEED,
+    STATE_DIM,
+    YAW_RATE,
+    Odometry,
+    ctrv_transition,
+    position_of,
+    select_states,
+    state_add,
+    state_mean,
+    state_residual,
+)
+from app.domain.filters.state import OutOfOrderMeasurement, SpfBelief, Update
+from app.domain.types import FloatArray, Gaussian, Measurement, wrap_angle
+
+Transition = Callable[[FloatArray, float], FloatArray]
+ProcessNoiseFn = Callable[[float, FloatArray], FloatArray]
+MeasurementFn = Callable[[FloatArray], FloatArray]
+
+
+def unscented_transform(
+    sigmas: FloatArray,
+    Wm: FloatArray,
+    Wc: FloatArray,
+    noise_cov: FloatArray | None = None,
+    mean_fn: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
+    residual_fn: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """filterpy's ``unscented_transform`` with the residual applied to all rows at once.
+
+    ``x = mean_fn(sigmas, Wm)``, ``P = sum_i Wc_i r_i r_i^T + noise_cov`` with
+    ``r_i = residual_fn(sigmas_i, x)``; ``residual_fn`` must broadcast over rows.
+
+    Parameters
+    ----------
+    sigmas : (N, n), Wm : (N,), Wc : (N,), noise_cov : (n, n) or None
+
+    Returns
+    -------
+    x : (n,), P : (n, n)
+    """
+    x = Wm @ sigmas if mean_fn is None else mean_fn(sigmas, Wm)
+    r = sigmas - x[None, :] if residual_fn is None else residual_fn(sigmas, x[None, :])
+    P = (Wc[:, None] * r).T @ r
+    if noise_cov is not None:
+        P = P + noise_cov
+    return x, P
+
+
+def condition_covariance(P: FloatArray, min_eigenvalue: float) -> FloatArray:
+    """Symmetrise P and raise eigenvalues below ``min_eigenvalue`` to it.
+
+    Round-off in ``P - K S K^T`` makes P drift asymmetric and, for near-singular
+    priors, indefinite; both break the next Cholesky.
+    """
+    P = 0.5 * (P + P.T)
+    try:
+        # cheap common case: already at least min_eigenvalue away from singular
+        np.linalg.cholesky(P - min_eigenvalue * np.eye(P.shape[0]))
+        return P
+    except np.linalg.LinAlgError:
+        vals, vecs = np.linalg.eigh(P)
+        P = (vecs * np.maximum(vals, min_eigenvalue)) @ vecs.T
+        return 0.5 * (P + P.T)
+
+
+def sigma_sqrt(A: FloatArray) -> FloatArray:
+    """U with U^T U = A, whose rows are the sigma-point offsets (filterpy's convention).
+
+    numpy's Cholesky is several times cheaper than scipy's for 5 x 5; an eigen
+    square root covers a merely semi-definite A (e.g. a predicted P before flooring).
+    """
+    try:
+        return np.asarray(np.linalg.cholesky(A).T)
+    except np.linalg.LinAlgError:
+        vals, vecs = np.linalg.eigh(0.5 * (A + A.T))
+        return np.asarray((vecs * np.sqrt(np.maximum(vals, 0.0))).T)
+
+
+class _VectorisedUKF(UnscentedKalmanFilter):
+    """filterpy's UKF with fx and the cross covariance applied to all sigma points at once."""
+
+    def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
+        fx = self.fx if fx is None else fx
+        self.sigmas_f = fx(self.points_fn.sigma_points(self.x, self.P), dt, **fx_args)
+
+    def cross_variance(self, x: Any, z: Any, sigmas_f: Any, sigmas_h: Any) -> FloatArray:
+        dx = self.residual_x(sigmas_f, x)
+        dz = self.residual_z(sigmas_h, z)
+        return np.asarray((self.Wc[:, None] * dx).T @ dz)
+
+
+@dataclass(frozen=True, slots=True)
+class Correction:
+    """One prior (x, P) updated against L measurements: the batched raw results.
+
+    means (L, 5), covs (L, 5, 5), innovations (L, k), S (L, k, k), nis (L,),
+    log_likelihood (L,) = log N(innovation; 0, S).
+    """
+
+    means: FloatArray
+    covs: FloatArray
+    innovations: FloatArray
+    S: FloatArray
+    nis: FloatArray
+    log_likelihood: FloatArray
+
+
+class SigmaPointFilter:
+    """Sigma-point filter (SPF) on s = [x, y, theta, v, theta_dot].
+
+    ``transition`` and ``process_noise(dt, x) -> Q`` default to CTRV with
+    ``config.noise``; tests swap in a linear model. Thread-safe: the one filterpy
+    object is guarded by a lock.
+    """
+
+    def __init__(
+        self,
+        config: SpfConfig | None = None,
+        transition: Transition = ctrv_transition,
+        process_noise: ProcessNoiseFn | None = None,
+    ) -> None:
+        self.config = config if config is not None else SpfConfig()
+        c = self.config
+        self._points = MerweScaledSigmaPoints(
+            STATE_DIM, c.alpha, c.beta, c.kappa, sqrt_method=sigma_sqrt
+        )
+        self._ukf = _VectorisedUKF(
+            dim_x=STATE_DIM,
+            dim_z=2,
+            dt=0.0,
+            hx=position_of,
+            fx=transition,
+            points=self._points,
+            x_mean_fn=state_mean,
+            residual_x=state_residual,
+            state_add=state_add,
+        )
+        self._process_noise = process_noise or self._ctrv_noise
+        self._lock = threading.Lock()
+
+    def _ctrv_noise(self, dt: float, x: FloatArray) -> FloatArray:
+        return self.config.noise.Q(dt, float(x[HEADING]))
+
+    # ---- beliefs in, beliefs out -------------------------------------------------
+
+    def initialize(self, measurement: Measurement, heading: float) -> SpfBelief:
+        """Belief from a first fix and the heading of its matched map image."""
+        z = measurement.position - measurement.error.mean
+        x, P = self.initial_moments(z, measurement.error.cov, heading)
+        return SpfBelief(Gaussian(x, P), measurement.timestamp)
+
+    def predict(self, belief: SpfBelief, timestamp: float) -> SpfBelief:
+        """Belief at ``timestamp`` >= belief.timestamp (equal: unchanged)."""
+        dt = time_step(belief.timestamp, timestamp)
+        if dt == 0.0:
+            return belief
+        x, P = self.predict_moments(belief.state.mean, belief.state.cov, dt)
+        return SpfBelief(Gaussian(x, P), timestamp)
+
+    def update(self, belief: SpfBelief, measurement: Measurement) -> Update:
+        """Predict to the fix's time, then correct with z = position - error.mean, R = error.cov."""
+        prior = self.predict(belief, measurement.timestamp)
+        z = measurement.position - measurement.error.mean
+        c = self.correct(prior.state.mean, prior.state.cov, z[None], measurement.error.cov[None])
+        return self._record(prior, c, measurement.source)
+
+    def update_odometry(self, belief: SpfBelief, odometry: Odometry) -> Update:
+        """Predict to the reading's time, then correct with measured speed / yaw rate."""
+        prior = self.predict(belief, odometry.timestamp)
+        hx = select_states(odometry.indices)
+        c = self.correct(
+            prior.state.mean, prior.state.cov, odometry.z()[None], odometry.R()[None], hx
+        )
+        return self._record(prior, c, {"kind": "odometry"})
+
+    def _record(self, prior: SpfBelief, c: Correction, source: dict[str, Any]) -> Update:
+        nis = float(c.nis[0])
+        cfg = self.config
+        threshold, passed, rejected = gate(
+            nis, c.innovations.shape[1], cfg.gate_level, cfg.reject_outliers
+        )
+        posterior = (
+            prior if rejected else SpfBelief(Gaussian(c.means[0], c.covs[0]), prior.timestamp)
+        )
+        return Update(
+            posterior=posterior,
+            prior=prior,
+            innovation=c.innovations[0],
+            S=c.S[0],
+            nis=nis,
+            chi2_threshold=threshold,
+            passed=passed,
+            rejected=rejected,
+            source=dict(source),
+            log_likelihood=float(c.log_likelihood[0]),
+        )
+
+    # ---- raw moments (shared with the Gaussian-sum filter) -----------------------
+
+    def initial_moments(
+        self, position: FloatArray, position_cov: FloatArray, heading: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """Initial x (5,), P (5, 5) from a position (2,) with covariance (2, 2) and a heading."""
+        prior = self.config.prior
+        x = np.array(
+            [position[0], position[1], wrap_angle(heading), prior.speed_mean, prior.yaw_rate_mean]
+        )
+        P = np.zeros((STATE_DIM, STATE_DIM))
+        P[:2, :2] = position_cov
+        P[HEADING, HEADING] = prior.heading_std**2
+        P[SPEED, SPEED] = prior.speed_std**2
+        P[YAW_RATE, YAW_RATE] = prior.yaw_rate_std**2
+        return x, condition_covariance(P, self.config.min_eigenvalue)
+
+    def predict_moments(
+        self, x: FloatArray, P: FloatArray, dt: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """filterpy predict of (x (5,), P (5, 5)) over dt > 0; returns the prior x, P."""
+        with self._lock:
+            ukf = self._ukf
+            # filterpy rebinds x and P (never writes into them), so no copies needed
+            ukf.x, ukf.P = x, P
+            ukf.Q = self._process_noise(dt, x)
+            ukf.predict(dt=dt, UT=unscented_transform)
+            x_prior, P_prior = ukf.x, ukf.P
+        return x_prior, condition_covariance(P_prior, self.config.min_eigenvalue)
+
+    def correct(
+        self,
+        x: FloatArray,
+        P: FloatArray,
+        zs: FloatArray,
+        Rs: FloatArray,
+        hx: MeasurementFn = position_of,
+    ) -> Correction:
+        """filterpy update of one prior against each of L measurements z_l with noise R_l.
+
+        Parameters
+        ----------
+        x : (5,), P : (5, 5) the prior
+        zs : (L, k), Rs : (L, k, k)
+        hx : measurement function, (5,) -> (k,)
+        """
+        n_meas = zs.shape[0]
+        means = np.empty((n_meas, STATE_DIM))
+        covs = np.empty((n_meas, STATE_DIM, STATE_DIM))
+        ys = np.empty(zs.shape)
+        Ss = np.empty(Rs.shape)
+        with self._lock:
+            ukf = self._ukf
+            # filterpy's update reuses the sigma points of the last predict, which
+            # may belong to another session: regenerate them from this prior
+            ukf.sigmas_f = self._points.sigma_points(x, P)
+            for i in range(n_meas):
+                ukf.x, ukf.P = x, P
+                ukf.update(zs[i], R=Rs[i], UT=unscented_transform, hx=hx)
+                means[i], covs[i], ys[i], Ss[i] = ukf.x, ukf.P, ukf.y, ukf.S
+        for i in range(n_meas):
+            covs[i] = condition_covariance(covs[i], self.config.min_eigenvalue)
+        nis, log_likelihood = innovation_stats(ys, Ss)
+        return Correction(means, covs, ys, Ss, nis, log_likelihood)
+
+
+def time_step(t_belief: float, t_new: float) -> float:
+    """dt = t_new - t_belief >= 0; raises OutOfOrderMeasurement when negative."""
+    dt = float(t_new) - float(t_belief)
+    if not math.isfinite(dt):
+        raise ValueError(f"timestamps must be finite, got {t_belief!r} -> {t_new!r}")
+    if dt < 0.0:
+        raise OutOfOrderMeasurement(
+            f"time {t_new!r} is {-dt:.6g} s before the belief's time {t_belief!r}",
+            detail={"belief_timestamp": float(t_belief), "timestamp": float(t_new)},
+        )
+    return dt

@@ -1,0 +1,176 @@
+"""Immutable filter beliefs, the update record, and their exact JSON-compatible form.
+
+A belief is the filter's whole state at one timestamp; every step returns a new one.
+``to_dict`` writes arrays with ``tolist()`` (Python's float repr round-trips), so
+``from_dict(json.loads(json.dumps(b.to_dict())))`` gives bit-identical arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from app.domain.errors import SessionConflict
+from app.domain.filters.config import FilterStateError, GsfConfig, SpfConfig
+from app.domain.filters.motion import STATE_DIM, state_mean, state_residual
+from app.domain.filters.reduction import moment_match
+from app.domain.types import FloatArray, Gaussian, GaussianMixture
+
+FORMAT_VERSION = 1
+
+
+class OutOfOrderMeasurement(SessionConflict, ValueError):
+    """A measurement or prediction time earlier than the belief's (dt < 0)."""
+
+
+@dataclass(frozen=True, slots=True)
+class SpfBelief:
+    """Sigma-point filter belief: a 5-D Gaussian state at ``timestamp`` (seconds)."""
+
+    state: Gaussian
+    timestamp: float
+
+    def __post_init__(self) -> None:
+        if self.state.dim != STATE_DIM:
+            raise ValueError(f"SPF state must be {STATE_DIM}-D, got {self.state.dim}")
+        object.__setattr__(self, "timestamp", float(self.timestamp))
+
+    def summary(self) -> Gaussian:
+        return self.state
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**_header("spf_belief"), "timestamp": self.timestamp, "state": self.state.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SpfBelief:
+        _check_header(d, "spf_belief")
+        try:
+            return cls(Gaussian.from_dict(d["state"]), _timestamp(d))
+        except (KeyError, TypeError, ValueError) as e:
+            raise FilterStateError(f"broken spf_belief: {e!r}") from e
+
+
+@dataclass(frozen=True, slots=True)
+class GsfBelief:
+    """Gaussian-sum filter belief: a mixture of 5-D Gaussians at ``timestamp``."""
+
+    mixture: GaussianMixture
+    timestamp: float
+
+    def __post_init__(self) -> None:
+        if self.mixture.dim != STATE_DIM:
+            raise ValueError(f"GSF mixands must be {STATE_DIM}-D, got {self.mixture.dim}")
+        object.__setattr__(self, "timestamp", float(self.timestamp))
+
+    def summary(self) -> Gaussian:
+        """The moment-matched Gaussian, with the circular mean for the heading."""
+        m = self.mixture
+        mean, cov = moment_match(m.weights, m.means, m.covs, state_residual, state_mean)
+        return Gaussian(mean, cov)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            **_header("gsf_belief"),
+            "timestamp": self.timestamp,
+            "mixture": self.mixture.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GsfBelief:
+        _check_header(d, "gsf_belief")
+        try:
+            m = d["mixture"]
+            mixture = GaussianMixture(
+                np.asarray(m["weights"]), np.asarray(m["means"]), np.asarray(m["covs"])
+            )
+            return cls(mixture, _timestamp(d))
+        except (KeyError, TypeError, ValueError) as e:
+            raise FilterStateError(f"broken gsf_belief: {e!r}") from e
+
+
+Belief = SpfBelief | GsfBelief
+
+
+@dataclass(frozen=True, slots=True)
+class Update:
+    """One measurement update with its provenance (Stone Soup's ``Update``).
+
+    Attributes
+    ----------
+    posterior, prior : belief after / before the update (equal when ``rejected``)
+    innovation : (k,) z - z_hat (moment-matched over the mixture pairs for a GSF)
+    S : (k, k) innovation covariance
+    nis : innovation^T S^-1 innovation
+    chi2_threshold : chi-square(k) quantile at the configured gate level
+    passed : nis <= chi2_threshold
+    rejected : the fix was discarded (rejection on and the test failed)
+    source : the measurement's provenance dict (error model, traversal, bin, ...)
+    log_likelihood : log p(z | z_1..k-1) under the filter's predictive density
+    pair_nis : (J * L,) NIS of each (state mixand, measurement component) pair, GSF only
+    """
+
+    posterior: Belief
+    prior: Belief
+    innovation: FloatArray
+    S: FloatArray
+    nis: float
+    chi2_threshold: float
+    passed: bool
+    rejected: bool
+    source: dict[str, Any] = field(default_factory=dict)
+    log_likelihood: float = float("nan")
+    pair_nis: FloatArray | None = None
+
+
+def filter_state_to_dict(config: SpfConfig | GsfConfig, belief: Belief) -> dict[str, Any]:
+    """Everything needed to continue a session: configuration plus belief."""
+    kind = "spf" if isinstance(config, SpfConfig) else "gsf"
+    expected = SpfBelief if kind == "spf" else GsfBelief
+    if not isinstance(belief, expected):
+        raise TypeError(f"a {kind} config goes with a {expected.__name__}")
+    return {
+        **_header(f"{kind}_state"),
+        "config": config.to_dict(),
+        "belief": belief.to_dict(),
+    }
+
+
+def filter_state_from_dict(d: dict[str, Any]) -> tuple[SpfConfig | GsfConfig, Belief]:
+    """Inverse of ``filter_state_to_dict``; raises FilterStateError on a bad dict."""
+    kind = d.get("kind") if isinstance(d, dict) else None
+    if kind not in ("spf_state", "gsf_state"):
+        raise FilterStateError(f"not a filter state: kind={kind!r}")
+    _check_header(d, kind)
+    if "config" not in d or "belief" not in d:
+        raise FilterStateError(f"broken {kind}: needs 'config' and 'belief'")
+    if kind == "spf_state":
+        return SpfConfig.from_dict(d["config"]), SpfBelief.from_dict(d["belief"])
+    return GsfConfig.from_dict(d["config"]), GsfBelief.from_dict(d["belief"])
+
+
+def _header(kind: str) -> dict[str, Any]:
+    return {"format_version": FORMAT_VERSION, "kind": kind}
+
+
+def _check_header(d: Any, kind: str) -> None:
+    if not isinstance(d, dict):
+        raise FilterStateError(f"{kind} must be a dict, got {type(d).__name__}")
+    version = d.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise FilterStateError(f"{kind} has no valid format_version (got {version!r})")
+    if version > FORMAT_VERSION:
+        raise FilterStateError(
+            f"{kind} has format_version {version}, newer than this credloc supports "
+            f"({FORMAT_VERSION}); upgrade credloc to load it"
+        )
+    if d.get("kind") != kind:
+        raise FilterStateError(f"expected kind {kind!r}, got {d.get('kind')!r}")
+
+
+def _timestamp(d: dict[str, Any]) -> float:
+    t = d["timestamp"]
+    if isinstance(t, bool) or not isinstance(t, int | float) or not np.isfinite(t):
+        raise ValueError(f"timestamp must be a finite number, got {t!r}")
+    return float(t)
