@@ -1,0 +1,254 @@
+"""Per-vehicle filter sessions: create, feed fixes, read, delete.
+
+A session is a stored record (``app/storage/sessions.py``) holding the filter's
+configuration and belief as JSON-compatible data. Every fix is applied inside the
+store's atomic ``update``: the filter step runs on the record read under the lock /
+check-and-set, so concurrent frames for one vehicle (even on two replicas) are
+serialised and a refused fix (older than the last one) changes nothing.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from app.domain.errors import InvalidInput, SessionConflict
+from app.domain.filters import (
+    FILTER_PRESETS,
+    GaussianSumFilter,
+    GsfBelief,
+    GsfConfig,
+    Odometry,
+    SigmaPointFilter,
+    SpfBelief,
+    SpfConfig,
+    Update,
+    filter_state_from_dict,
+    filter_state_to_dict,
+)
+from app.domain.filters.credibility import belief_position, credible_area
+from app.domain.types import Measurement
+from app.storage.sessions import SessionRecord, SessionStore
+
+CREDIBLE_LEVELS = (0.68, 0.95, 0.997)
+# Monte Carlo size for mixture credible areas in replies: ~1 ms, areas to a few percent
+AREA_SAMPLES = 4000
+
+
+@dataclass(frozen=True, slots=True)
+class SessionDefaults:
+    """Service-wide defaults a session may override at creation."""
+
+    gate_level: float = 0.99
+    reject_outliers: bool = False
+    gsf_components: int = 2
+    max_gap_s: float = 30.0  # after a longer gap without fixes the filter restarts
+
+
+def build_config(
+    kind: str, options: dict[str, Any], defaults: SessionDefaults
+) -> SpfConfig | GsfConfig:
+    """Filter configuration from a session's creation options."""
+    preset = options.get("preset", "car")
+    if preset not in FILTER_PRESETS:
+        raise InvalidInput(
+            f"unknown filter preset {preset!r}; choose from {sorted(FILTER_PRESETS)}"
+        )
+    spf = replace(
+        FILTER_PRESETS[preset],
+        gate_level=float(options.get("chi2_level", defaults.gate_level)),
+        reject_outliers=bool(options.get("reject_outliers", defaults.reject_outliers)),
+    )
+    if kind == "spf":
+        return spf
+    if kind == "gsf":
+        return GsfConfig(
+            spf=spf, max_components=int(options.get("gsf_components", defaults.gsf_components))
+        )
+    raise InvalidInput(f"filter must be 'spf' or 'gsf', got {kind!r}")
+
+
+class SessionService:
+    def __init__(self, store: SessionStore, defaults: SessionDefaults | None = None) -> None:
+        self.store = store
+        self.defaults = defaults or SessionDefaults()
+        self._filters: dict[str, SigmaPointFilter | GaussianSumFilter] = {}
+
+    def _filter(self, config: SpfConfig | GsfConfig) -> SigmaPointFilter | GaussianSumFilter:
+        # filters are stateless apart from their config: share one per config
+        key = repr(config)
+        if key not in self._filters:
+            self._filters[key] = (
+                SigmaPointFilter(config)
+                if isinstance(config, SpfConfig)
+                else GaussianSumFilter(config)
+            )
+        return self._filters[key]
+
+    # -- lifecycle --------------------------------------------------------------------
+    def create(self, vehicle_id: str, kind: str, options: dict[str, Any]) -> SessionRecord:
+        config = build_config(kind, options, self.defaults)
+        now = time.time()
+        record = SessionRecord(
+            id=uuid.uuid4().hex,
+            vehicle_id=vehicle_id,
+            filter=kind,
+            options={**options, "config": config.to_dict()},
+            created_at=now,
+            updated_at=now,
+        )
+        self.store.create(record)
+        return record
+
+    def get(self, session_id: str) -> SessionRecord:
+        return self.store.get(session_id)
+
+    def delete(self, session_id: str) -> None:
+        self.store.delete(session_id)
+
+    def count(self) -> int:
+        return self.store.count()
+
+    # -- updates ----------------------------------------------------------------------
+    def apply_fix(
+        self,
+        session_id: str,
+        measurement: Measurement,
+        heading: float | None,
+        odometry: Odometry | None = None,
+        fix: dict[str, Any] | None = None,
+    ) -> tuple[SessionRecord, dict[str, Any]]:
+        """Fuse one fix; returns the new record and the reply's posterior summary."""
+        out: dict[str, Any] = {}
+
+        def mutate(old: SessionRecord) -> SessionRecord:
+            _check_order(old, measurement.timestamp)
+            config, belief = self._load(old)
+            gap = None if belief is None else measurement.timestamp - belief.timestamp
+            flt = self._filter(config)
+            if odometry is not None and belief is not None:
+                belief = flt.update_odometry(belief, odometry).posterior  # type: ignore[arg-type]
+            if belief is None or (gap is not None and gap > self.defaults.max_gap_s):
+                posterior = flt.initialize(measurement, heading if heading is not None else 0.0)
+                update = None
+            else:
+                update = flt.update(belief, measurement)  # type: ignore[arg-type]
+                posterior = update.posterior
+            out.update(summarize(posterior, update, restarted=update is None, fix=fix))
+            return _advance(old, config, posterior, measurement.timestamp, out)
+
+        return self.store.update(session_id, mutate), out
+
+    def apply_no_fix(
+        self,
+        session_id: str,
+        timestamp: float,
+        odometry: Odometry | None = None,
+        fix: dict[str, Any] | None = None,
+    ) -> tuple[SessionRecord, dict[str, Any]]:
+        """A frame without a fix: predict (and fuse odometry) to its time."""
+        out: dict[str, Any] = {}
+
+        def mutate(old: SessionRecord) -> SessionRecord:
+            _check_order(old, timestamp)
+            config, belief = self._load(old)
+            if belief is None:
+                out.update({"posterior": None, "update": None, "fix": fix, "restarted": False})
+                return replace(
+                    old, last_timestamp=timestamp, n_frames=old.n_frames + 1, last=dict(out)
+                )
+            flt = self._filter(config)
+            update = flt.update_odometry(belief, odometry) if odometry is not None else None  # type: ignore[arg-type]
+            posterior = flt.predict(update.posterior if update else belief, timestamp)  # type: ignore[arg-type]
+            out.update(summarize(posterior, None, restarted=False, fix=fix))
+            return _advance(old, config, posterior, timestamp, out)
+
+        return self.store.update(session_id, mutate), out
+
+    def _load(
+        self, record: SessionRecord
+    ) -> tuple[SpfConfig | GsfConfig, SpfBelief | GsfBelief | None]:
+        if record.state is None:
+            cfg_dict = record.options["config"]
+            config = (
+                SpfConfig.from_dict(cfg_dict)
+                if record.filter == "spf"
+                else GsfConfig.from_dict(cfg_dict)
+            )
+            return config, None
+        return filter_state_from_dict(record.state)
+
+
+def _check_order(record: SessionRecord, timestamp: float) -> None:
+    if record.last_timestamp is not None and timestamp < record.last_timestamp:
+        raise SessionConflict(
+            f"frame timestamp {timestamp} is older than the session's last ({record.last_timestamp})",
+            detail={"last_timestamp": record.last_timestamp, "timestamp": timestamp},
+        )
+
+
+def _advance(
+    old: SessionRecord,
+    config: SpfConfig | GsfConfig,
+    posterior: SpfBelief | GsfBelief,
+    t: float,
+    out: dict[str, Any],
+) -> SessionRecord:
+    return replace(
+        old,
+        state=filter_state_to_dict(config, posterior),
+        last_timestamp=t,
+        n_frames=old.n_frames + 1,
+        last=dict(out),
+    )
+
+
+def summarize(
+    belief: SpfBelief | GsfBelief,
+    update: Update | None,
+    restarted: bool,
+    fix: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """The posterior as the API reports it (JSON-compatible)."""
+    summary = belief.summary()
+    pos = belief_position(belief)
+    areas = credible_area(pos, CREDIBLE_LEVELS, n_samples=AREA_SAMPLES)
+    components = None
+    if isinstance(belief, GsfBelief):
+        m = belief.mixture
+        components = [
+            {"weight": float(w), "mean": mu.tolist(), "covariance": c.tolist()}
+            for w, mu, c in zip(m.weights, m.means, m.covs, strict=True)
+        ]
+    return {
+        "timestamp": belief.timestamp,
+        "posterior": {
+            "mean": {
+                k: float(v)
+                for k, v in zip(
+                    ("x", "y", "heading", "speed", "yaw_rate"), summary.mean, strict=True
+                )
+            },
+            "covariance": summary.cov.tolist(),
+            "position_covariance": summary.cov[:2, :2].tolist(),
+            "components": components,
+            "credible_area_m2": {
+                str(c): float(a) for c, a in zip(CREDIBLE_LEVELS, areas, strict=True)
+            },
+        },
+        "update": None
+        if update is None
+        else {
+            "nis": float(update.nis),
+            "chi2_threshold": float(update.chi2_threshold),
+            "passed": bool(update.passed),
+            "rejected": bool(update.rejected),
+            "innovation": np.asarray(update.innovation).tolist(),
+        },
+        "restarted": restarted,
+        "fix": fix,
+    }

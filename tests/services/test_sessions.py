@@ -1,0 +1,82 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.domain.errors import InvalidInput, SessionConflict
+from app.domain.types import Gaussian, GaussianMixture, Measurement
+from app.services.sessions import SessionService
+from app.storage.sessions import MemorySessionStore
+
+
+def _fix(t: float, x: float, y: float = 0.0, mixture: bool = False) -> Measurement:
+    err = Gaussian(np.zeros(2), np.diag([1.0, 0.5]))
+    mix = None
+    if mixture:
+        mix = GaussianMixture(
+            np.array([0.7, 0.2, 0.1]),
+            np.array([[0.0, 0.0], [1.0, 0.0], [-5.0, 2.0]]),
+            np.array([np.eye(2) * 0.5, np.eye(2), np.eye(2) * 20]),
+        )
+    return Measurement(t, np.array([x, y]), err, mix, source={"traversal": "a"})
+
+
+@pytest.mark.parametrize("kind", ["spf", "gsf"], ids=["spf", "gsf"])
+def test_session_tracks_a_straight_drive(kind: str) -> None:
+    svc = SessionService(MemorySessionStore())
+    rec = svc.create("car-7", kind, {"preset": "car"})
+    rng = np.random.default_rng(0)
+    out = {}
+    for k in range(30):
+        t = 0.1 * k
+        rec, out = svc.apply_fix(
+            rec.id, _fix(t, 10.0 * t + rng.normal(0, 0.5), rng.normal(0, 0.5), kind == "gsf"), 0.0
+        )
+    post = out["posterior"]
+    assert abs(post["mean"]["speed"] - 10.0) < 3.0
+    assert abs(post["mean"]["x"] - 29.0) < 2.0
+    assert out["update"]["nis"] >= 0 and isinstance(out["update"]["passed"], bool)
+    a68, a95, a997 = (post["credible_area_m2"][k] for k in ("0.68", "0.95", "0.997"))
+    assert 0 < a68 < a95 < a997
+    assert (post["components"] is None) == (kind == "spf")
+    assert rec.n_frames == 30 and rec.last_timestamp == pytest.approx(2.9)
+    assert svc.get(rec.id).state == rec.state
+
+
+def test_older_frame_is_refused_and_changes_nothing() -> None:
+    svc = SessionService(MemorySessionStore())
+    rec = svc.create("car", "spf", {})
+    rec, _ = svc.apply_fix(rec.id, _fix(1.0, 0.0), 0.0)
+    rec, _ = svc.apply_fix(rec.id, _fix(2.0, 10.0), 0.0)
+    with pytest.raises(SessionConflict, match="older than the session's last"):
+        svc.apply_fix(rec.id, _fix(1.5, 5.0), 0.0)
+    assert svc.get(rec.id) == rec
+
+
+def test_no_fix_frames_predict() -> None:
+    svc = SessionService(MemorySessionStore())
+    rec = svc.create("car", "spf", {})
+    rec, out = svc.apply_no_fix(rec.id, 0.5)
+    assert out["posterior"] is None and rec.state is None
+    for k in range(10):
+        rec, _ = svc.apply_fix(rec.id, _fix(1.0 + 0.1 * k, 1.0 * k), 0.0)
+    rec, out = svc.apply_no_fix(rec.id, 3.0)
+    assert out["update"] is None and out["posterior"]["mean"]["x"] > 9.0
+
+
+def test_long_gap_restarts_the_filter() -> None:
+    svc = SessionService(MemorySessionStore())
+    rec = svc.create("car", "spf", {})
+    rec, _ = svc.apply_fix(rec.id, _fix(0.0, 0.0), 0.0)
+    rec, out = svc.apply_fix(rec.id, _fix(100.0, 500.0), 0.0)
+    assert out["restarted"] and out["posterior"]["mean"]["x"] == pytest.approx(500.0)
+
+
+@pytest.mark.parametrize(
+    "kind, options, match",
+    [("ekf", {}, "spf' or 'gsf"), ("spf", {"preset": "boat"}, "unknown filter preset")],
+    ids=["kind", "preset"],
+)
+def test_bad_options(kind: str, options: dict, match: str) -> None:
+    with pytest.raises(InvalidInput, match=match):
+        SessionService(MemorySessionStore()).create("car", kind, options)
