@@ -11,9 +11,12 @@ from starlette.concurrency import run_in_threadpool
 
 from app import __version__
 from app.api.errors import install_error_handlers
-from app.api.routes import health
+from app.api.metrics import Metrics, install_metrics
+from app.api.routes import health, sessions
 from app.config import Settings, get_settings
 from app.services.runtime import MapRuntime
+from app.services.sessions import SessionDefaults, SessionService
+from app.storage.sessions import make_session_store
 
 log = logging.getLogger("credloc")
 
@@ -23,9 +26,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        store = make_session_store(settings.session_store, settings.sessions.ttl_seconds)
+        app.state.sessions = SessionService(store, session_defaults(settings))
         app.state.runtime = await run_in_threadpool(MapRuntime.load, settings.map_dir)
-        yield
-        app.state.runtime = None
+        try:
+            yield
+        finally:
+            app.state.runtime = None
+            store.close()
 
     app = FastAPI(
         title="credloc",
@@ -35,6 +43,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.runtime = None
+    app.state.metrics = Metrics()
     install_error_handlers(app)
+    install_metrics(app, app.state.metrics)
     app.include_router(health.router)
+    app.include_router(sessions.router)
     return app
+
+
+def session_defaults(settings: Settings) -> SessionDefaults:
+    return SessionDefaults(
+        gate_level=settings.filter.chi2_level,
+        reject_outliers=settings.filter.reject_outliers,
+        gsf_components=settings.filter.gsf_components,
+    )

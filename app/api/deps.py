@@ -9,6 +9,7 @@ from fastapi import Depends, Request
 from app.config import Settings
 from app.domain.errors import ModelNotReady
 from app.services.runtime import MapRuntime
+from app.services.sessions import SessionService
 
 
 def get_app_settings(request: Request) -> Settings:
@@ -24,3 +25,10 @@ def get_runtime(request: Request) -> MapRuntime:
 
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 RuntimeDep = Annotated[MapRuntime, Depends(get_runtime)]
+
+
+def get_sessions(request: Request) -> SessionService:
+    return request.app.state.sessions  # type: ignore[no-any-return]
+
+
+SessionsDep = Annotated[SessionService, Depends(get_sessions)]

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep
 
@@ -30,3 +31,11 @@ async def readyz(request: Request) -> Any:
 async def map_info(runtime: RuntimeDep) -> dict[str, Any]:
     """The served map: traversals, conditions, feature preset, origin."""
     return runtime.map_info()
+
+
+@router.get("/metrics", include_in_schema=False)
+async def metrics(request: Request) -> Response:
+    """Prometheus metrics."""
+    sessions = getattr(request.app.state, "sessions", None)
+    live = await run_in_threadpool(sessions.count) if sessions is not None else None
+    return request.app.state.metrics.render(live)  # type: ignore[no-any-return]

@@ -1,0 +1,86 @@
+"""Per-vehicle filter sessions over REST."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Response, status
+from starlette.concurrency import run_in_threadpool
+
+from app.api.deps import SessionsDep
+from app.api.schemas import FixIn, OdometryIn, SessionCreate, SessionOut
+from app.domain.filters import Odometry
+from app.domain.types import Gaussian, GaussianMixture, Measurement
+from app.storage.sessions import SessionRecord
+
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+
+
+def session_out(record: SessionRecord) -> SessionOut:
+    return SessionOut(
+        id=record.id, vehicle_id=record.vehicle_id, filter=record.filter, options=record.options,
+        created_at=record.created_at, updated_at=record.updated_at, revision=record.revision,
+        n_frames=record.n_frames, last_timestamp=record.last_timestamp, last=record.last,
+    )  # fmt: skip
+
+
+def odometry_of(odo: OdometryIn | None, timestamp: float) -> Odometry | None:
+    if odo is None or (odo.speed is None and odo.yaw_rate is None):
+        return None
+    return Odometry(timestamp, odo.speed, odo.speed_std, odo.yaw_rate, odo.yaw_rate_std)
+
+
+def measurement_of(fix: FixIn) -> Measurement:
+    """A client fix -> Measurement (a mixture alone also gives its moment-matched Gaussian)."""
+    mixture = None
+    if fix.gmm:
+        mixture = GaussianMixture(
+            np.array([c.weight for c in fix.gmm]),
+            np.array([c.mean for c in fix.gmm]),
+            np.array([c.covariance for c in fix.gmm]),
+        )
+    if fix.covariance is not None:
+        error = Gaussian(np.zeros(2), np.asarray(fix.covariance))
+    else:
+        assert mixture is not None
+        error = mixture.moment_matched()
+    return Measurement(
+        fix.timestamp,
+        np.array([fix.position.x, fix.position.y]),
+        error,
+        mixture,
+        source={"kind": "client"},
+    )
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionOut)
+async def create_session(body: SessionCreate, sessions: SessionsDep) -> SessionOut:
+    """Open a filter session for one vehicle."""
+    opts = body.options.model_dump(exclude_none=True)
+    return session_out(await run_in_threadpool(sessions.create, body.vehicle_id, body.filter, opts))
+
+
+@router.get("/{session_id}", response_model=SessionOut)
+async def get_session(session_id: str, sessions: SessionsDep) -> SessionOut:
+    """A session's configuration and its latest posterior."""
+    return session_out(await run_in_threadpool(sessions.get, session_id))
+
+
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
+async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
+    """Close a session."""
+    await run_in_threadpool(sessions.delete, session_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post("/{session_id}/fixes")
+async def post_fix(session_id: str, fix: FixIn, sessions: SessionsDep) -> dict[str, Any]:
+    """Fuse a fix computed elsewhere (position + covariance and/or mixture)."""
+    m = measurement_of(fix)
+    odo = odometry_of(fix.odometry, fix.timestamp)
+    fix_info = {"kind": "client", "position": {"x": fix.position.x, "y": fix.position.y}}
+    record, out = await run_in_threadpool(
+        sessions.apply_fix, session_id, m, fix.heading, odo, fix_info
+    )
+    return {"session_id": record.id, "revision": record.revision, **out}

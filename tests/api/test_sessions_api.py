@@ -1,0 +1,133 @@
+"""Sessions over HTTP through the real app (lifespan runs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.config import Settings
+from app.main import create_app
+
+
+@pytest.fixture
+def client(gardens_point_bundle: Path):
+    with TestClient(create_app(Settings(map_dir=gardens_point_bundle))) as c:
+        yield c
+
+
+def _fix(t: float, x: float, **extra) -> dict:
+    return {
+        "timestamp": t,
+        "position": {"x": x, "y": 0.0},
+        "covariance": [[1.0, 0.0], [0.0, 1.0]],
+        "heading": 0.0,
+        **extra,
+    }
+
+
+def test_session_lifecycle(client: TestClient) -> None:
+    r = client.post("/v1/sessions", json={"vehicle_id": "car-1", "filter": "gsf"})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    for k in range(5):
+        r = client.post(f"/v1/sessions/{sid}/fixes", json=_fix(k * 0.5, 5.0 * k))
+        assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["revision"] == 5 and body["update"]["nis"] >= 0
+    assert set(body["posterior"]["credible_area_m2"]) == {"0.68", "0.95", "0.997"}
+    got = client.get(f"/v1/sessions/{sid}").json()
+    assert got["n_frames"] == 5 and got["last"]["posterior"] == body["posterior"]
+    assert client.delete(f"/v1/sessions/{sid}").status_code == 204
+    assert client.get(f"/v1/sessions/{sid}").status_code == 404
+    assert "credloc_live_sessions 0.0" in client.get("/metrics").text
+
+
+def test_fix_with_mixture_only(client: TestClient) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v", "filter": "gsf"}).json()["id"]
+    gmm = [
+        {"weight": 0.8, "mean": [0.0, 0.0], "covariance": [[1.0, 0.0], [0.0, 1.0]]},
+        {"weight": 0.2, "mean": [3.0, 0.0], "covariance": [[9.0, 0.0], [0.0, 9.0]]},
+    ]
+    r = client.post(
+        f"/v1/sessions/{sid}/fixes",
+        json={"timestamp": 0.0, "position": {"x": 1, "y": 2}, "gmm": gmm},
+    )
+    assert r.status_code == 200, r.text
+    assert len(r.json()["posterior"]["components"]) >= 1
+
+
+@pytest.mark.parametrize(
+    "payload, where",
+    [
+        ({"timestamp": 0.0, "position": {"x": 0, "y": 0}}, "covariance or a gmm"),
+        (_fix(0.0, 0.0, covariance=[[1, 2], [2, 1]]), "positive definite"),
+        (_fix(0.0, 0.0, covariance=[[1, 0], [0.5, 1]]), "symmetric"),
+        (_fix(0.0, 0.0, covariance=[[1, 0, 0], [0, 1, 0]]), "2x2"),
+        ({**_fix(0.0, 0.0), "timestamp": "soon"}, "timestamp"),
+        ({**_fix(0.0, 0.0), "colour": "red"}, "colour"),
+        (
+            {
+                "timestamp": 0,
+                "position": {"x": 0, "y": 0},
+                "gmm": [{"weight": 0.5, "mean": [0, 0], "covariance": [[1, 0], [0, 1]]}],
+            },
+            "sum to 1",
+        ),
+    ],
+    ids=[
+        "no-uncertainty",
+        "indefinite",
+        "asymmetric",
+        "shape",
+        "timestamp-type",
+        "unknown-field",
+        "gmm-weights",
+    ],
+)
+def test_invalid_fix_is_422_and_changes_nothing(
+    client: TestClient, payload: dict, where: str
+) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+    r = client.post(f"/v1/sessions/{sid}/fixes", json=payload)
+    assert r.status_code == 422
+    err = r.json()["error"]
+    assert err["code"] == "invalid_parameters" and where in str(err["detail"])
+    assert client.get(f"/v1/sessions/{sid}").json()["revision"] == 0
+
+
+def test_older_frame_is_409(client: TestClient) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+    assert client.post(f"/v1/sessions/{sid}/fixes", json=_fix(2.0, 0.0)).status_code == 200
+    r = client.post(f"/v1/sessions/{sid}/fixes", json=_fix(1.0, 0.0))
+    assert r.status_code == 409 and r.json()["error"]["code"] == "session_conflict"
+    assert client.get(f"/v1/sessions/{sid}").json()["revision"] == 1
+
+
+@pytest.mark.parametrize(
+    "method, path, payload",
+    [
+        ("get", "/v1/sessions/nope", None),
+        ("delete", "/v1/sessions/nope", None),
+        ("post", "/v1/sessions/nope/fixes", _fix(0, 0)),
+    ],
+    ids=["get", "delete", "fix"],
+)
+def test_unknown_session_is_404(client: TestClient, method: str, path: str, payload) -> None:
+    r = getattr(client, method)(path, **({"json": payload} if payload else {}))
+    assert r.status_code == 404 and r.json()["error"]["code"] == "unknown_session"
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        {"vehicle_id": ""},
+        {"vehicle_id": "v", "filter": "ekf"},
+        {"vehicle_id": "v", "options": {"preset": "boat"}},
+    ],
+    ids=["empty-vehicle", "filter", "preset"],
+)
+def test_invalid_session_create_is_422(client: TestClient, payload: dict) -> None:
+    r = client.post("/v1/sessions", json=payload)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_parameters"
