@@ -11,8 +11,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 from scipy.special import logsumexp
 
+from app.domain.error_model.bounds import ecdf_masses, weighted_conformal_quantiles
 from app.domain.types import FloatArray, GaussianMixture
 
 DEFAULT_HDR_SAMPLES = 20_000
@@ -99,3 +101,60 @@ def hdr_level_of(
     lp = mixture_logpdf(mixture, points)
     below = np.searchsorted(logp, lp, side="left")  # samples with log p < log p(x)
     return np.asarray(1.0 - below / logp.shape[0])
+
+
+def sample_with_log_density(
+    mixture: GaussianMixture, n_samples: int = DEFAULT_HDR_SAMPLES, seed: int = 0
+) -> tuple[FloatArray, FloatArray]:
+    """The draws behind :func:`sample_log_density`, unsorted: points (n, dim), log p (n,).
+
+    Same seed, same draws: ``np.sort(logp)`` equals ``sample_log_density(...)``, so
+    thresholds computed from it equal :func:`hdr_log_thresholds`.
+    """
+    rng = np.random.default_rng(seed)
+    points = sample_mixture(mixture, n_samples, rng)
+    return points, mixture_logpdf(mixture, points)
+
+
+def hdr_areas(sample_logp: FloatArray, log_thresholds: FloatArray) -> FloatArray:
+    """Area (volume) of each region ``{log p >= t}`` from draws X ~ p, shape (L,).
+
+    Importance estimate ``E_p[1{log p(X) >= t} / p(X)]``; an unbounded region
+    (t = -inf) has infinite area. The estimate is noisiest for levels near 1, where
+    the region's edge is in the sparse tail of the draws.
+    """
+    lp = np.asarray(sample_logp, dtype=np.float64)
+    t = np.asarray(log_thresholds, dtype=np.float64)
+    inv_p = np.exp(-lp)
+    inside = lp[None, :] >= t[:, None]
+    area = (inside * inv_p[None, :]).sum(axis=1) / lp.shape[0]
+    return np.where(np.isfinite(t), area, np.inf)
+
+
+def conformal_log_thresholds(
+    logp: FloatArray, weights: FloatArray, levels: Sequence[float] | FloatArray
+) -> tuple[FloatArray, npt.NDArray[np.bool_], FloatArray, FloatArray]:
+    """HDR thresholds recalibrated on data: the region holds >= c of the (weighted) points.
+
+    The score is -log p (small = inside); the threshold for level c is the score's
+    conformal upper bound at rank ceil((n + 1) c) (weighted: at c (n_eff + 1) / n_eff
+    of the weighted ECDF, n_eff the Kish size). Too few points for a level gives
+    t = -inf: the whole plane.
+
+    Parameters
+    ----------
+    logp : (n,) log density of the fitting points under the mixture
+    weights : (n,) non-negative
+    levels : (L,)
+
+    Returns
+    -------
+    log_thresholds : (L,)
+    sufficient : (L,) bool, False where the threshold is -inf
+    mass_above : (L,) weighted fraction with log p > t (strictly inside)
+    mass_at : (L,) weighted fraction with log p == t (on the contour, ties)
+    """
+    score = -np.asarray(logp, dtype=np.float64)
+    bound, ok = weighted_conformal_quantiles(score, weights, levels)
+    below, at = ecdf_masses(score, weights, bound)
+    return -bound, ok, below, at

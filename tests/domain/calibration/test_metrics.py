@@ -1,0 +1,127 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.domain.calibration.metrics import (
+    ECE_LEVELS,
+    CoverageScores,
+    bootstrap_ece,
+    calibration_report,
+    coverage_at,
+    expected_calibration_error,
+    inclusion,
+    observed_confidence,
+    sharpness,
+)
+from app.domain.error_model.base import DEFAULT_LEVELS
+from app.domain.error_model.config import ErrorModelConfig
+from app.domain.error_model.evaluate import score_records
+from app.domain.error_model.fit import fit_error_models
+from app.domain.error_model.records import ErrorRecords
+from app.domain.error_model.synthetic import step_errors
+
+LEVELS = np.asarray(DEFAULT_LEVELS)
+
+
+def perfect_continuous(rng: np.random.Generator, n: int) -> CoverageScores:
+    """A calibrated model of a continuous score: error i is inside level c iff U_i <= c."""
+    u = rng.uniform(size=(n, 1))
+    inside = u <= LEVELS[None, :]
+    return CoverageScores.from_inside(LEVELS, inside, radius=np.broadcast_to(LEVELS, inside.shape))
+
+
+def step_records(rng: np.random.Generator, n: int) -> ErrorRecords:
+    err = step_errors(rng, n, p_zero=0.4)
+    text = lambda v: np.full(n, v)  # noqa: E731
+    return ErrorRecords(
+        rng.integers(0, 400, n), err, text("db"), text("q"), text("day"), text("day"), text("ok")
+    )
+
+
+@pytest.fixture(scope="module")
+def step_model() -> dict:
+    # the "perfect" model of step-valued errors: its ECDF is the truth up to 1/sqrt(20000)
+    train = step_records(np.random.default_rng(0), 20_000)
+    cfg = ErrorModelConfig(gmm=None, grouping=None)
+    return fit_error_models(train, cfg)
+
+
+def test_a_calibrated_continuous_model_has_small_ece(rng: np.random.Generator) -> None:
+    scores = perfect_continuous(rng, 5000)
+    assert expected_calibration_error(scores) < 0.01
+    # no ties: the tie-aware ECE is the plain one
+    assert expected_calibration_error(scores, tie_aware=True) == expected_calibration_error(scores)
+
+
+def test_a_miscalibrated_model_is_caught(rng: np.random.Generator) -> None:
+    u = rng.uniform(size=(4000, 1))
+    overconfident = CoverageScores.from_inside(LEVELS, u <= 0.7 * LEVELS[None, :])
+    assert expected_calibration_error(overconfident) == pytest.approx(
+        0.3 * np.mean(ECE_LEVELS), abs=0.01
+    )
+    cov = coverage_at(overconfident)
+    assert set(cov) == {0.68, 0.95, 0.997}
+    assert cov[0.95] == pytest.approx(0.665, abs=0.02)
+
+
+def test_tie_aware_ece_sees_through_step_valued_data(step_model: dict) -> None:
+    plain, tie_aware = [], []
+    for seed in range(20):
+        test = step_records(np.random.default_rng(100 + seed), 120)
+        scores = score_records(step_model, test)
+        assert scores.tie.any(), "errors exactly at the bound"
+        plain.append(expected_calibration_error(scores))
+        tie_aware.append(expected_calibration_error(scores, tie_aware=True, seed=seed))
+    # a perfect model: tie-aware ECE is sampling noise (~3 % at n = 120), plain ECE is not
+    assert np.mean(tie_aware) < 0.045
+    assert np.mean(plain) > 0.10
+    assert np.mean(plain) > 2.5 * np.mean(tie_aware)
+
+
+def test_tie_breaking_is_seeded_and_keeps_regions_nested(step_model: dict) -> None:
+    scores = score_records(step_model, step_records(np.random.default_rng(7), 500))
+    a = inclusion(scores, tie_aware=True, seed=3)
+    np.testing.assert_array_equal(a, inclusion(scores, tie_aware=True, seed=3))
+    assert np.all(np.diff(a.astype(int), axis=1) >= 0), "inside at c implies inside at c' > c"
+    plain = inclusion(scores)
+    assert np.all(a <= plain), "tie-breaking only moves ties outside"
+
+
+def test_bootstrap_interval(rng: np.random.Generator) -> None:
+    small, large = perfect_continuous(rng, 200), perfect_continuous(rng, 5000)
+    lo, hi = bootstrap_ece(small, n_boot=400, seed=1)
+    assert lo <= expected_calibration_error(small) <= hi
+    assert (lo, hi) == bootstrap_ece(small, n_boot=400, seed=1)
+    lo_l, hi_l = bootstrap_ece(large, n_boot=400, seed=1)
+    assert hi_l - lo_l < hi - lo
+
+
+def test_sharpness_is_the_median_radius() -> None:
+    radius = np.tile(np.arange(1.0, 6.0)[:, None], (1, LEVELS.size))
+    scores = CoverageScores.from_inside(LEVELS, np.ones_like(radius, dtype=bool), radius)
+    assert sharpness(scores) == {0.68: 3.0, 0.95: 3.0}
+
+
+def test_report_and_subsets(rng: np.random.Generator) -> None:
+    scores = perfect_continuous(rng, 600)
+    rep = calibration_report(scores, n_boot=200)
+    assert rep.n == 600 and rep.ece_ci[0] <= rep.ece <= rep.ece_ci[1]
+    assert len(rep.observed) == LEVELS.size and set(rep.to_dict()) >= {
+        "ece",
+        "coverage",
+        "sharpness",
+    }
+    half = scores.subset(np.arange(600) < 300)
+    assert half.n == 300
+    both = CoverageScores.concat([half, scores.subset(np.arange(600) >= 300)])
+    np.testing.assert_array_equal(observed_confidence(both), observed_confidence(scores))
+    with pytest.raises(ValueError, match="must be"):
+        CoverageScores(
+            LEVELS,
+            np.ones((3, 2), bool),
+            np.ones((3, 2), bool),
+            np.ones((3, 2)),
+            np.ones((3, 2)),
+            np.ones((3, 2)),
+        )

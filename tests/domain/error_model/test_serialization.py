@@ -1,0 +1,128 @@
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.domain.error_model.base import FORMAT_VERSION, ErrorModelFormatError
+from app.domain.error_model.config import ErrorModelConfig
+from app.domain.error_model.fit import fit_error_models
+from app.domain.error_model.gmm import GmmConfig
+from app.domain.error_model.groups import CROSS_CONDITION
+from app.domain.error_model.synthetic import synthetic_records
+from app.domain.error_model.traversal import TraversalErrorModel
+
+CONFIG = ErrorModelConfig(gmm=GmmConfig(hdr_samples=4000))
+
+
+@pytest.fixture(scope="module")
+def model() -> TraversalErrorModel:
+    rec = synthetic_records(np.random.default_rng(3), {"a": "day", "b": "day", "c": "night"}, 150)
+    return fit_error_models(rec, CONFIG, fitted_at="2025-06-01T12:00:00Z", traversals=["a"])["a"]
+
+
+def test_round_trip_is_exact(model: TraversalErrorModel) -> None:
+    text = model.to_json()
+    assert "Infinity" not in text and "NaN" not in text  # strict JSON
+    back = TraversalErrorModel.from_json(text)
+    assert back.to_json() == text
+    assert back.config == model.config and back.fitted_at == model.fitted_at
+    for kind in ("gaussian", "gmm"):
+        for n_kpm, heading, group in [
+            (5, 0.3, None),
+            (150, -2.0, CROSS_CONDITION),
+            (5000, 3.0, "x"),
+        ]:
+            u = model.predict(n_kpm, heading, kind=kind, radius=3.0, group=group)
+            v = back.predict(n_kpm, heading, kind=kind, radius=3.0, group=group)
+            np.testing.assert_array_equal(u.covariance, v.covariance)
+            np.testing.assert_array_equal(u.mixture.means, v.mixture.means)
+            np.testing.assert_array_equal(u.mixture.weights, v.mixture.weights)
+            np.testing.assert_array_equal(u.equivalent_radii, v.equivalent_radii)
+            assert u.status == v.status and u.prob_within == v.prob_within
+            assert u.provenance == v.provenance
+
+
+def test_file_describes_its_data(model: TraversalErrorModel) -> None:
+    d = json.loads(model.to_json())
+    assert d["format"] == "credloc.error_model" and d["format_version"] == FORMAT_VERSION
+    assert d["fitted_at"] == "2025-06-01T12:00:00Z"
+    assert set(d["data"]["per_partner"]) == {"b", "c"}
+    assert d["config"]["grouping"] == "pair_kind"
+    assert d["gaussian"]["binning"]["lower_edges"][0] == 0.0
+    # levels without enough samples are written as null, not as a made-up number
+    pairs = [
+        (b, s)
+        for cell in d["gaussian"]["groups"]["*"]
+        for b, s in zip(cell["bounds"], cell["status"], strict=True)
+    ]
+    assert any(s == "insufficient" for _, s in pairs)  # 0.997 needs >= 333 records in a bin
+    assert all((b is None) == (s == "insufficient") for b, s in pairs)
+
+
+def _newer_top(d: dict[str, Any]) -> None:
+    d["format_version"] = FORMAT_VERSION + 1
+
+
+def _newer_nested(d: dict[str, Any]) -> None:
+    d["gmm"]["format_version"] = FORMAT_VERSION + 1
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (_newer_top, "newer than the supported"),
+        (_newer_nested, "newer than the supported"),
+        (lambda d: d.pop("gaussian"), "missing field 'gaussian'"),
+        (lambda d: d["gaussian"].pop("groups"), "missing field 'groups'"),
+        (
+            lambda d: d["gaussian"]["groups"]["*"][0].__setitem__("bounds", [1.0]),
+            "bounds must have shape",
+        ),
+        (
+            lambda d: d["gaussian"]["groups"]["*"][0].__setitem__(
+                "status", ["ok"] * 20 + ["great"]
+            ),
+            "unknown status 'great'",
+        ),
+        (lambda d: d["gmm"]["groups"]["*"].pop(), "cells for"),
+        (lambda d: d.__setitem__("format", "something-else"), "not a credloc.error_model file"),
+        (lambda d: d.__setitem__("kind", "gaussian_error_model"), "expected kind"),
+        (lambda d: d["config"].__setitem__("fit_on", "sideways"), "fit_on must be one of"),
+        (
+            lambda d: d["gaussian"]["binning"].__setitem__("lower_edges", [0, 5, 1]),
+            "strictly increasing",
+        ),
+    ],
+    ids=[
+        "newer-file",
+        "newer-section",
+        "no-gaussian",
+        "no-groups",
+        "short-bounds",
+        "bad-status",
+        "missing-bin",
+        "foreign-format",
+        "wrong-kind",
+        "bad-config",
+        "bad-binning",
+    ],  # fmt: skip
+)
+def test_broken_or_newer_files_are_refused(
+    model: TraversalErrorModel, edit: Callable[[dict[str, Any]], Any], message: str
+) -> None:
+    d = copy.deepcopy(model.to_dict())
+    edit(d)
+    with pytest.raises(ErrorModelFormatError, match=message):
+        TraversalErrorModel.from_dict(d)
+
+
+def test_not_json_is_refused() -> None:
+    with pytest.raises(ErrorModelFormatError, match="not valid JSON"):
+        TraversalErrorModel.from_json("{truncated")
+    with pytest.raises(ErrorModelFormatError, match="expected a JSON object"):
+        TraversalErrorModel.from_json("[1, 2]")
