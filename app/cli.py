@@ -39,7 +39,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     bundle = simulate_bundle(
-        args.preset, Path(args.bundle), seed=args.seed, overwrite=args.overwrite, workers=args.workers
+        args.preset,
+        Path(args.bundle),
+        seed=args.seed,
+        overwrite=args.overwrite,
+        workers=args.workers,
     )
     n = sum(t.n_images for t in bundle.manifest.traversals)
     print(f"simulated {n} images in {len(bundle.manifest.traversals)} traversals "
@@ -88,13 +92,78 @@ def cmd_localize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress_printer(json_lines: bool, what: str) -> Callable[[int, int, str], None]:
+    """Progress as JSON lines on stdout (for the rebuild job) or a bar on stderr."""
+    if json_lines:
+
+        def emit(done: int, total: int, item: str) -> None:
+            print(json.dumps({"event": "progress", "stage": what, "done": done, "total": total, "item": item}),
+                  flush=True)  # fmt: skip
+
+        return emit
+    from tqdm import tqdm
+
+    bar: dict[str, Any] = {}
+
+    def show(done: int, total: int, item: str) -> None:
+        if "bar" not in bar:
+            bar["bar"] = tqdm(total=total, desc=what, unit="pair", file=sys.stderr)
+        bar["bar"].set_postfix_str(item)
+        bar["bar"].update(done - bar["bar"].n)
+        if done >= total:
+            bar["bar"].close()
+
+    return show
+
+
+def _error_model_config(args: argparse.Namespace) -> Any:
+    from dataclasses import replace
+
+    from app.domain.error_model.config import ErrorModelConfig
+
+    cfg = ErrorModelConfig()
+    grouping = None if args.grouping == "none" else args.grouping
+    return replace(cfg, fit_on=args.fit_on, grouping=grouping)
+
+
+def cmd_build_error_models(args: argparse.Namespace) -> int:
+    from app.services.errormodels import build_error_models
+
+    result = build_error_models(
+        Path(args.bundle),
+        config=_error_model_config(args),
+        progress=_progress_printer(args.progress_json, "cross-validation"),
+        self_check=not args.no_self_check,
+    )
+    if args.progress_json:
+        print(json.dumps({"event": "done", "version": result["version"]}), flush=True)
+    else:
+        print(f"error models {result['version']}: {len(result['traversals'])} traversals, "
+              f"{result['n_fixed_records']} fixes of {result['n_records']} records, "
+              f"{result['build_seconds']} s")  # fmt: skip
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.what == "retrieval":
         from app.services.eval_retrieval import evaluate_retrieval
 
         report = evaluate_retrieval(Path(args.bundle), args.queries, mode=args.mode, n=args.top_n)
+    elif args.what == "calibration":
+        from app.services.errormodels import evaluate_calibration
+
+        report = evaluate_calibration(
+            Path(args.bundle), args.queries, config=_error_model_config(args),
+            out_dir=Path(args.out) if args.out else None,
+            progress=None if args.json else _progress_printer(False, "cross-validation"),
+        )  # fmt: skip
     else:
-        raise SystemExit(f"evaluate {args.what}: not available in this build")
+        from app.services.eval_filters import evaluate_filters
+
+        report = evaluate_filters(
+            Path(args.bundle), args.queries, corrupt=args.corrupt,
+            out_dir=Path(args.out) if args.out else None,
+        )  # fmt: skip
     _print_json(report) if args.json else print(json.dumps(report, indent=1))
     return 0
 
@@ -128,6 +197,13 @@ def ensure_demo_map(map_dir: Path) -> None:
 
 
 # -- parser ---------------------------------------------------------------------------
+def _error_model_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--fit-on", choices=["db", "query"], default="db",
+                   help="db: model of m from pairs where m is the database; query: the paper's literal reading")  # fmt: skip
+    s.add_argument("--grouping", choices=["pair_kind", "query_condition", "condition_pair", "none"],
+                   default="pair_kind", help="what besides n_kpm the models condition on")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="credloc", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -154,9 +230,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("build-map", help="extract features, learn the vocabulary, build indexes")
     s.add_argument("bundle")
-    s.add_argument("--preset", default=None, help="feature preset (default: the bundle's or xfeat-1024)")
+    s.add_argument(
+        "--preset", default=None, help="feature preset (default: the bundle's or xfeat-1024)"
+    )
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_build_map)
+
+    s = sub.add_parser("build-error-models", help="cross-validate traversals and fit error models")
+    s.add_argument("bundle")
+    _error_model_args(s)
+    s.add_argument("--no-self-check", action="store_true", help="skip leave-one-out calibration")
+    s.add_argument("--progress-json", action="store_true", help="progress as JSON lines on stdout")
+    s.set_defaults(func=cmd_build_error_models)
 
     s = sub.add_parser("localize", help="localize one image against a built map")
     s.add_argument("bundle")
@@ -170,6 +255,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--queries", type=_csv_list, required=True)
     s.add_argument("--mode", choices=["per-traversal", "pooled"], default="per-traversal")
     s.add_argument("--top-n", type=int, default=3)
+    s.add_argument(
+        "--corrupt", choices=["blur", "saltpepper"], help="filters: corrupt ~5%% of frames"
+    )
+    s.add_argument("--out", help="folder for PNG / markdown reports")
+    _error_model_args(s)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_evaluate)
 
@@ -198,7 +288,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from app.storage.importers import ImportErrorDetail
         from app.storage.tables import TableError
 
-        if isinstance(exc, CredlocError | BundleError | ImportErrorDetail | TableError) and not args.verbose:
+        if (
+            isinstance(exc, CredlocError | BundleError | ImportErrorDetail | TableError)
+            and not args.verbose
+        ):
             print(f"credloc {args.command}: error: {exc}", file=sys.stderr)
             return 2
         raise

@@ -1,0 +1,261 @@
+"""Cross-validation: localize traversals against each other and record the errors.
+
+Two kinds of runs, both reusing the features stored in the bundle (nothing is
+extracted twice) and both cached under ``records/<key>/`` so refits and re-evaluations
+do not match again (``key`` hashes everything that changes a result: feature preset,
+index build, localizer settings):
+
+* **pair records** (what error models are fitted on): every image of query traversal
+  q localized against database traversal m *alone*, for every ordered pair q != m;
+  one file per pair, so an interrupted build resumes where it stopped.
+* **query runs** (what evaluations score): every image of a held-out traversal
+  localized against a set of database traversals at once, exactly as the service
+  does, optionally with corrupted frames (re-extracted from the corrupted image).
+
+The error of a fix is ``delta = predicted - true`` in the map frame, expressed in the
+ego frame of the *matched map image* (``R(heading_match)^T delta``): at query time the
+matched image's heading is all that is known, so fitting uses the same frame.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from app.domain.error_model.records import ErrorRecords
+from app.domain.types import LocalizationResult, rotation
+from app.services.localization import Localizer
+from app.storage.bundle import MapBundle
+
+log = logging.getLogger("credloc.crossval")
+
+Progress = Callable[[int, int, str], None]
+RUN_FORMAT_VERSION = 1
+
+
+def records_key(bundle: MapBundle, localizer: Localizer) -> str:
+    """Hash of what changes a localization result (preset, index build, localizer config)."""
+    cfg = asdict(localizer.config)
+    cfg.pop("verify_workers", None)
+    cfg.pop("torch_threads", None)
+    cfg.pop("limits", None)
+    payload = {
+        "preset": localizer.preset.name,
+        "index": bundle.manifest.stages.get("index"),
+        "features": bundle.manifest.stages.get("features"),
+        "localizer": cfg,
+        "run_format": RUN_FORMAT_VERSION,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[
+        :16
+    ]
+
+
+def ego_error(
+    fix_xy: npt.NDArray[np.float64], true_xy: npt.NDArray[np.float64], heading: float
+) -> npt.NDArray[np.float64]:
+    """delta = fix - truth rotated into the ego frame of heading: R(heading)^T delta."""
+    return np.asarray(rotation(heading).T @ (np.asarray(fix_xy) - np.asarray(true_xy)))
+
+
+@dataclass(frozen=True)
+class QueryRun:
+    """Per-frame results of localizing one query traversal against a database set."""
+
+    query_traversal: str
+    query_condition: str
+    database: tuple[str, ...]
+    timestamp: npt.NDArray[np.float64]
+    true_xy: npt.NDArray[np.float64]  # (N, 2)
+    true_heading: npt.NDArray[np.float64]
+    status: npt.NDArray[np.str_]
+    fix_xy: npt.NDArray[np.float64]  # (N, 2), NaN for no-fix
+    match_traversal: npt.NDArray[np.str_]  # "" for no-fix
+    match_heading: npt.NDArray[np.float64]
+    n_kpm: npt.NDArray[np.int64]
+    corrupted: npt.NDArray[np.bool_]
+
+    @property
+    def ok(self) -> npt.NDArray[np.bool_]:
+        return np.asarray(self.status == "ok")
+
+    def error_map(self) -> npt.NDArray[np.float64]:
+        return np.asarray(self.fix_xy - self.true_xy)
+
+    def to_records(
+        self, db_conditions: dict[str, str], query_condition: Sequence[str] | None = None
+    ) -> ErrorRecords:
+        """As error records: db = the matched traversal, error in its image's ego frame.
+
+        ``query_condition`` overrides the (true) condition per frame, e.g. with the
+        condition a classifier estimated, which is all the service knows.
+        """
+        n = len(self.status)
+        err = np.full((n, 2), np.nan)
+        for i in np.flatnonzero(self.ok):
+            err[i] = ego_error(self.fix_xy[i], self.true_xy[i], float(self.match_heading[i]))
+        qc = np.asarray(
+            query_condition if query_condition is not None else [self.query_condition] * n
+        )
+        return ErrorRecords(
+            n_kpm=self.n_kpm,
+            err_ego=err,
+            db_traversal=self.match_traversal,
+            query_traversal=np.full(n, self.query_traversal),
+            db_condition=np.array([db_conditions.get(t, "") for t in self.match_traversal]),
+            query_condition=qc,
+            status=self.status,
+        )
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(
+            tmp, format_version=RUN_FORMAT_VERSION, query_traversal=self.query_traversal,
+            query_condition=self.query_condition, database=np.array(self.database), timestamp=self.timestamp,
+            true_xy=self.true_xy, true_heading=self.true_heading, status=self.status, fix_xy=self.fix_xy,
+            match_traversal=self.match_traversal, match_heading=self.match_heading, n_kpm=self.n_kpm,
+            corrupted=self.corrupted,
+        )  # fmt: skip
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> QueryRun:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["format_version"]) != RUN_FORMAT_VERSION:
+                raise ValueError(
+                    f"{path}: query run format {int(z['format_version'])} not supported"
+                )
+            return cls(
+                str(z["query_traversal"]), str(z["query_condition"]), tuple(str(t) for t in z["database"]),
+                z["timestamp"], z["true_xy"], z["true_heading"], z["status"], z["fix_xy"],
+                z["match_traversal"], z["match_heading"], z["n_kpm"], z["corrupted"],
+            )  # fmt: skip
+
+
+def run_from_results(
+    bundle: MapBundle, query: str, database: Sequence[str], results: Sequence[LocalizationResult],
+    corrupted: npt.NDArray[np.bool_] | None = None,
+) -> QueryRun:  # fmt: skip
+    table = bundle.table(query)
+    n = len(results)
+    fix = np.full((n, 2), np.nan)
+    match_t = np.full(n, "", dtype=object)
+    match_h = np.zeros(n)
+    kpm = np.zeros(n, dtype=np.int64)
+    for i, r in enumerate(results):
+        if r.winner is not None:
+            fix[i] = r.winner.pose.xy
+            match_t[i], match_h[i], kpm[i] = (
+                r.winner.traversal,
+                r.winner.pose.heading,
+                r.winner.n_kpm,
+            )
+        elif r.candidates:
+            kpm[i] = r.candidates[0].n_kpm
+    return QueryRun(
+        query, table.condition, tuple(database), table.timestamp.copy(), table.positions.copy(),
+        table.heading.copy(), np.array([r.status for r in results]), fix, match_t.astype(np.str_), match_h,
+        kpm, np.zeros(n, bool) if corrupted is None else corrupted,
+    )  # fmt: skip
+
+
+def _localize_stored_all(
+    localizer: Localizer, query: str, database: Sequence[str], workers: int
+) -> list[LocalizationResult]:
+    ids = [str(i) for i in localizer.bundle.table(query).image_id]
+
+    def one(image_id: str) -> LocalizationResult:
+        return localizer.localize_stored(query, image_id, list(database))
+
+    # MNN (torch) and MAGSAC (OpenCV) release the GIL: threads keep both cores busy
+    with ThreadPoolExecutor(max(1, workers), "credloc-xval") as pool:
+        return list(pool.map(one, ids))
+
+
+def pair_run(
+    localizer: Localizer, cache_dir: Path, query: str, db: str, workers: int = 2
+) -> QueryRun:
+    """Query traversal against one database traversal (cached per pair)."""
+    path = cache_dir / f"pair__{query}__{db}.npz"
+    if path.is_file():
+        return QueryRun.load(path)
+    results = _localize_stored_all(localizer, query, [db], workers)
+    run = run_from_results(localizer.bundle, query, [db], results)
+    run.save(path)
+    return run
+
+
+def collect_pair_records(
+    localizer: Localizer,
+    traversals: Sequence[str],
+    cache_dir: Path,
+    progress: Progress | None = None,
+    workers: int = 2,
+) -> ErrorRecords:
+    """Records of every ordered pair (q, m), q != m, of ``traversals``."""
+    bundle = localizer.bundle
+    conditions = {t: bundle.info(t).condition for t in bundle.traversal_names()}
+    pairs = [(q, m) for q in traversals for m in traversals if q != m]
+    parts = []
+    for k, (q, m) in enumerate(pairs):
+        parts.append(pair_run(localizer, cache_dir, q, m, workers).to_records(conditions))
+        if progress is not None:
+            progress(k + 1, len(pairs), f"{q} -> {m}")
+    return ErrorRecords.concat(parts)
+
+
+def database_signature(database: Sequence[str]) -> str:
+    return hashlib.sha256(",".join(sorted(database)).encode()).hexdigest()[:10]
+
+
+Corrupter = Callable[[npt.NDArray[np.uint8], int], npt.NDArray[np.uint8]]
+
+
+def query_run(
+    localizer: Localizer,
+    cache_dir: Path,
+    query: str,
+    database: Sequence[str],
+    corrupt: tuple[str, npt.NDArray[np.int64], Corrupter] | None = None,
+    workers: int = 2,
+) -> QueryRun:
+    """A held-out traversal localized against ``database`` as the service would.
+
+    ``corrupt`` = (name, frame indices, fn(image, index) -> image): those frames are
+    decoded, corrupted and re-extracted; every other frame uses its stored features.
+    """
+    import cv2
+
+    tag = "clean" if corrupt is None else corrupt[0]
+    path = cache_dir / f"run__{query}__{database_signature(database)}__{tag}.npz"
+    if path.is_file():
+        run = QueryRun.load(path)
+        if run.database == tuple(database):
+            return run
+    n = len(localizer.bundle.table(query))
+    bad = np.zeros(n, bool)
+    if corrupt is not None:
+        bad[np.asarray(corrupt[1], dtype=np.int64)] = True
+    ids = [str(i) for i in localizer.bundle.table(query).image_id]
+
+    def one(i: int) -> LocalizationResult:
+        if not bad[i]:
+            return localizer.localize_stored(query, ids[i], list(database))
+        assert corrupt is not None
+        img = cv2.imread(str(localizer.bundle.image_path(query, i)), cv2.IMREAD_COLOR)
+        return localizer.localize_image(corrupt[2](img, i), list(database))
+
+    with ThreadPoolExecutor(max(1, workers), "credloc-qrun") as pool:
+        results = list(pool.map(one, range(n)))
+    run = run_from_results(localizer.bundle, query, database, results, bad)
+    run.save(path)
+    return run

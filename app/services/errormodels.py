@@ -1,0 +1,389 @@
+"""Build, load and evaluate the per-traversal sensor error models of a map bundle.
+
+``build_error_models`` runs the cross-validation (``crossval.py``), fits one model
+per database traversal (``app/domain/error_model``), fits the query-condition
+classifier, scores itself by leave-one-traversal-out, and commits a new version
+(``app/storage/error_models.py``: staged, validated, then named in CURRENT).
+``evaluate_calibration`` is the held-out evaluation behind
+``credloc evaluate calibration``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.domain.calibration.metrics import calibration_report
+from app.domain.calibration.plots import ece_table_markdown, reliability_diagram
+from app.domain.condition import ConditionClassifier, image_statistics
+from app.domain.error_model.base import Uncertainty
+from app.domain.error_model.config import ErrorModelConfig
+from app.domain.error_model.evaluate import score_records
+from app.domain.error_model.fit import fit_error_models
+from app.domain.error_model.records import ErrorRecords
+from app.domain.error_model.traversal import TraversalErrorModel
+from app.services.crossval import Progress, collect_pair_records, query_run, records_key
+from app.services.localization import Localizer, LocalizerConfig
+from app.storage.atomic import atomic_write_json
+from app.storage.bundle import MapBundle, open_bundle
+from app.storage.error_models import ErrorModelStore
+
+log = logging.getLogger("credloc.errormodels")
+KINDS = ("gaussian", "gmm")
+
+
+@dataclass(frozen=True)
+class ErrorModelSet:
+    """One committed version: a model per traversal plus the condition classifier."""
+
+    version: str
+    models: dict[str, TraversalErrorModel]
+    classifier: ConditionClassifier | None
+    meta: dict[str, Any]
+
+    @classmethod
+    def load(cls, store: ErrorModelStore, version: str) -> ErrorModelSet:
+        meta = store.meta(version)
+        models = {
+            t: TraversalErrorModel.from_dict(store.read_json(version, f"{t}.json"))
+            for t in meta["traversals"]
+        }
+        clf = None
+        if (store.path(version) / "condition.json").is_file():
+            clf = ConditionClassifier.from_dict(store.read_json(version, "condition.json"))
+        return cls(version, models, clf, meta)
+
+    def estimate_condition(self, image: npt.NDArray[Any]) -> tuple[str | None, dict[str, float]]:
+        """The query's likely condition (and class probabilities) from its pixels."""
+        if self.classifier is None:
+            return None, {}
+        p = self.classifier.probabilities(image_statistics(image))[0]
+        return self.classifier.labels[int(np.argmax(p))], {
+            lbl: float(v) for lbl, v in zip(self.classifier.labels, p, strict=True)
+        }
+
+    def predict(
+        self,
+        traversal: str,
+        n_kpm: int,
+        heading: float,
+        condition: str | None,
+        kind: str,
+        levels: Sequence[float] | None = None,
+        radius: float | None = None,
+    ) -> Uncertainty:
+        model = self.models.get(traversal)
+        if model is None:
+            from app.domain.errors import ModelNotReady
+
+            raise ModelNotReady(
+                f"error-model version {self.version} has no model for traversal {traversal!r}"
+            )
+        return model.predict(
+            n_kpm,
+            heading,
+            kind=kind,
+            levels=levels,
+            radius=radius,
+            group=model.group_for(condition),
+        )
+
+
+def load_current(bundle: MapBundle, version: str | None = None) -> ErrorModelSet | None:
+    store = ErrorModelStore(bundle.error_models_dir)
+    version = version or store.current()
+    return None if version is None else ErrorModelSet.load(store, version)
+
+
+# -- condition classifier -------------------------------------------------------------
+def condition_statistics(
+    bundle: MapBundle, traversal: str, cache_dir: Path
+) -> npt.NDArray[np.float64]:
+    """image_statistics of every image of a traversal (cached; they depend on pixels only)."""
+    path = cache_dir / "condition" / f"{traversal}.npy"
+    if path.is_file():
+        return np.load(path)
+    stats = np.array(
+        [
+            image_statistics(cv2.imread(str(bundle.image_path(traversal, i)), cv2.IMREAD_COLOR))
+            for i in range(len(bundle.table(traversal)))
+        ]
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.save(path, stats)
+    return stats
+
+
+def fit_condition_classifier(
+    bundle: MapBundle, traversals: Sequence[str], cache_dir: Path
+) -> ConditionClassifier:
+    feats = [condition_statistics(bundle, t, cache_dir) for t in traversals]
+    labels = [
+        bundle.info(t).condition
+        for t, f in zip(traversals, feats, strict=True)
+        for _ in range(len(f))
+    ]
+    return ConditionClassifier.fit(np.concatenate(feats), labels)
+
+
+# -- held-out evaluation ----------------------------------------------------------------
+@dataclass
+class Workspace:
+    """What the cross-validation of one bundle shares: localizer, caches, conditions."""
+
+    bundle: MapBundle
+    localizer: Localizer
+    cache_dir: Path
+    workers: int = 2
+
+    @classmethod
+    def open(cls, bundle: MapBundle, traversals: Sequence[str], workers: int = 2) -> Workspace:
+        loc = Localizer.from_bundle(bundle, traversals=list(traversals), config=LocalizerConfig())
+        return cls(bundle, loc, bundle.records_dir / records_key(bundle, loc), workers)
+
+    @property
+    def conditions(self) -> dict[str, str]:
+        return {t: self.bundle.info(t).condition for t in self.bundle.traversal_names()}
+
+    def pair_records(
+        self, traversals: Sequence[str], progress: Progress | None = None
+    ) -> ErrorRecords:
+        return collect_pair_records(
+            self.localizer, traversals, self.cache_dir, progress, self.workers
+        )
+
+    def heldout_records(
+        self,
+        query: str,
+        database: Sequence[str],
+        classifier: ConditionClassifier | None,
+        corrupt: Any = None,
+    ) -> ErrorRecords:
+        run = query_run(self.localizer, self.cache_dir, query, database, corrupt, self.workers)
+        est = None
+        if classifier is not None:
+            est = classifier.predict(condition_statistics(self.bundle, query, self.cache_dir))
+        return run.to_records(self.conditions, est)
+
+
+def score(
+    models: dict[str, TraversalErrorModel], records: ErrorRecords, kind: str
+) -> dict[str, Any]:
+    report = calibration_report(score_records(models, records, kind=kind))
+    d = report.to_dict()
+    return {
+        "ece": d["ece"],
+        "ece_ci": d["ece_ci"],
+        "ece_tie_aware": d["ece_tie_aware"],
+        "ece_tie_aware_ci": d["ece_tie_aware_ci"],
+        "coverage": {k: d["coverage"][k] for k in ("0.68", "0.95", "0.997") if k in d["coverage"]},
+        "sharpness_m": d["sharpness"],
+        "curve": {"levels": d["levels"], "observed": d["observed"]},
+    }
+
+
+def evaluate_heldout(
+    ws: Workspace,
+    queries: Sequence[str],
+    database: Sequence[str],
+    config: ErrorModelConfig,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Fit on ``database`` alone, score each query traversal localized against it."""
+    fit_records = ws.pair_records(database, progress)
+    models = fit_error_models(fit_records, config, fitted_at=_now())
+    clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
+    out: dict[str, Any] = {}
+    for q in queries:
+        recs = ws.heldout_records(q, database, clf)
+        out[q] = {
+            "n": int(recs.ok.sum()),
+            "no_fix_rate": float(recs.no_fix_rate),
+            "condition": ws.bundle.info(q).condition,
+        }
+        out[q].update(
+            {kind: score(models, recs, kind) for kind in KINDS if kind == "gaussian" or config.gmm}
+        )
+    return out
+
+
+def evaluate_calibration(
+    bundle_root: Path,
+    queries: Sequence[str],
+    config: ErrorModelConfig | None = None,
+    out_dir: Path | None = None,
+    progress: Progress | None = None,
+    paper_literal: bool = True,
+) -> dict[str, Any]:
+    """``credloc evaluate calibration``: held-out queries, models refitted without them."""
+    bundle = open_bundle(bundle_root, require=("features", "index"))
+    unknown = [q for q in queries if q not in bundle.traversal_names()]
+    if unknown:
+        raise KeyError(f"unknown query traversals {unknown}; bundle has {bundle.traversal_names()}")
+    database = [t for t in bundle.traversal_names("database") if t not in queries]
+    if len(database) < 2:
+        raise ValueError(
+            "need at least two database traversals besides the queries to fit error models"
+        )
+    config = config or ErrorModelConfig()
+    ws = Workspace.open(bundle, list(database) + list(queries))
+    report = evaluate_heldout(ws, queries, database, config, progress)
+    if paper_literal:
+        from dataclasses import replace
+
+        literal = evaluate_heldout(ws, queries, database, replace(config, fit_on="query"))
+        for q in queries:
+            report[q]["paper_literal"] = {k: literal[q][k] for k in KINDS if k in literal[q]}
+    if out_dir is not None:
+        write_calibration_artifacts(
+            report, Path(out_dir), title=f"{bundle.manifest.name}: held out {', '.join(queries)}"
+        )
+    return report
+
+
+def write_calibration_artifacts(
+    report: dict[str, Any], out_dir: Path, title: str
+) -> dict[str, str]:
+    """Reliability diagram PNG, Table-I markdown and the JSON report."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kinds = [k for k in KINDS if all(k in r for r in report.values())]
+    curves = {
+        k.capitalize() if k == "gaussian" else "GMM": {
+            f"{q} ({r['condition']})": (
+                np.array(r[k]["curve"]["levels"]),
+                np.array(r[k]["curve"]["observed"]),
+            )
+            for q, r in report.items()
+        }
+        for k in kinds
+    }
+    ece = {
+        name: {c: report[c.split(" ")[0]][k]["ece"] for c in curves[name]}
+        for name, k in zip(curves, kinds, strict=True)
+    }
+    png = reliability_diagram(curves, out_dir / "reliability.png", title=title, ece=ece)
+    rows = {}
+    for name, k in zip(curves, kinds, strict=True):
+        rows[name] = {report[q]["condition"] + f" ({q})": report[q][k]["ece"] for q in report}
+        rows[name + " (tie-aware)"] = {
+            report[q]["condition"] + f" ({q})": report[q][k]["ece_tie_aware"] for q in report
+        }
+    md = ece_table_markdown(rows)
+    (out_dir / "calibration.md").write_text(md + "\n")
+    atomic_write_json(out_dir / "calibration.json", report)
+    return {"png": str(png), "markdown": str(out_dir / "calibration.md")}
+
+
+# -- building a version -------------------------------------------------------------------
+def build_error_models(
+    bundle_root: Path,
+    config: ErrorModelConfig | None = None,
+    progress: Progress | None = None,
+    self_check: bool = True,
+    make_current: bool = True,
+) -> dict[str, Any]:
+    """Cross-validate, fit, self-check and commit a new error-model version."""
+    t0 = time.perf_counter()
+    bundle = open_bundle(bundle_root, require=("features", "index"))
+    database = bundle.traversal_names("database")
+    if len(database) < 2:
+        raise ValueError("error models need at least two database traversals")
+    config = config or ErrorModelConfig()
+    store = ErrorModelStore(bundle.error_models_dir)
+    with store.writer_lock():
+        store.clean_staging()
+        ws = Workspace.open(bundle, database)
+        records = ws.pair_records(database, progress)
+        models = fit_error_models(records, config, fitted_at=_now())
+        clf = fit_condition_classifier(bundle, database, ws.cache_dir)
+        check = _self_check(ws, database, config) if self_check and len(database) >= 3 else {}
+        version, staging = store.stage()
+        for t, m in models.items():
+            (staging / f"{t}.json").write_text(m.to_json())
+        atomic_write_json(staging / "condition.json", clf.to_dict())
+        if check:
+            write_calibration_artifacts(
+                check, staging, title=f"{bundle.manifest.name}: leave one traversal out"
+            )
+        meta = _meta(bundle, ws, records, models, config, check, time.perf_counter() - t0)
+        store.commit(
+            version,
+            staging,
+            meta,
+            validate=lambda p: _validate(store, p.name),
+            make_current=make_current,
+        )
+    return {"version": version, **meta}
+
+
+def _self_check(ws: Workspace, database: Sequence[str], config: ErrorModelConfig) -> dict[str, Any]:
+    """Leave one database traversal out at a time: the version's calibration summary."""
+    out: dict[str, Any] = {}
+    for held in database:
+        rest = [t for t in database if t != held]
+        out.update(evaluate_heldout(ws, [held], rest, config))
+    return out
+
+
+def _validate(store: ErrorModelStore, version: str) -> None:
+    em = ErrorModelSet.load(store, version)
+    for t, model in em.models.items():
+        lo = int(model.binning.lower[0])
+        for kind in KINDS:
+            if kind == "gmm" and model.gmm is None:
+                continue
+            u = model.predict(max(lo, 30), 0.3, kind=kind, radius=5.0)
+            if not np.all(np.isfinite(u.covariance)) or np.linalg.eigvalsh(u.covariance).min() <= 0:
+                raise ValueError(f"version {version}: traversal {t} gives an unusable covariance")
+
+
+def _meta(
+    bundle: MapBundle,
+    ws: Workspace,
+    records: ErrorRecords,
+    models: dict[str, TraversalErrorModel],
+    config: ErrorModelConfig,
+    check: dict[str, Any],
+    seconds: float,
+) -> dict[str, Any]:
+    summary = {
+        q: {
+            "condition": r["condition"],
+            "n": r["n"],
+            **{
+                k: {
+                    "ece": r[k]["ece"],
+                    "ece_tie_aware": r[k]["ece_tie_aware"],
+                    "coverage": r[k]["coverage"],
+                }
+                for k in KINDS
+                if k in r
+            },
+        }
+        for q, r in check.items()
+    }
+    return {
+        "created_at": _now(),
+        "bundle": bundle.manifest.name,
+        "traversals": sorted(models),
+        "records_key": ws.cache_dir.name,
+        "n_records": len(records),
+        "n_fixed_records": int(records.ok.sum()),
+        "config": config.to_dict(),
+        "build_seconds": round(seconds, 1),
+        "calibration": {"method": "leave one database traversal out", "per_traversal": summary},
+        "reliability_png": "reliability.png" if check else None,
+    }
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")

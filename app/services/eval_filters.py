@@ -1,0 +1,254 @@
+"""The paper's filter evaluation (Table II): d_err and covariance credibility.
+
+Held-out query traversals are localized against the remaining database traversals
+(``crossval.query_run``, cached) and run in time order through four filters:
+
+1. ``baseline+spf``: SPF with one constant covariance per condition, tuned on
+   validation data (leave-one-out runs inside the database: the scale of the
+   validation errors' covariance that minimises the validation d_err);
+2. ``gaussian+spf``: SPF with R from the Gaussian error model of each fix;
+3. ``baseline+gsf``: GSF with one constant 3-component mixture per condition, fitted
+   to the validation errors;
+4. ``gmm+gsf``: GSF with the GMM error model of each fix.
+
+d_err is the mean distance between the posterior mean and the truth over the frames
+after the first fix; credibility at c is the fraction of those frames whose true
+position lies in the posterior's region of probability c (chi-square ellipse for a
+Gaussian, highest-density region for a mixture).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from app.domain.error_model.config import ErrorModelConfig
+from app.domain.error_model.fit import fit_error_models
+from app.domain.filters import (
+    FILTER_PRESETS,
+    GaussianSumFilter,
+    GsfConfig,
+    SigmaPointFilter,
+    SpfConfig,
+)
+from app.domain.filters.credibility import belief_position, credible_level
+from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
+from app.services.crossval import QueryRun, ego_error
+from app.services.errormodels import Workspace, condition_statistics, fit_condition_classifier
+from app.storage.bundle import open_bundle
+
+log = logging.getLogger("credloc.eval_filters")
+LEVELS = (0.68, 0.95, 0.997)
+METHODS = ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf")
+SCALE_GRID = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+NoiseFn = Callable[[int], tuple[Gaussian, GaussianMixture | None]]
+
+
+@dataclass(frozen=True)
+class FilterRun:
+    """Posterior track of one filter over one query run."""
+
+    method: str
+    mean_xy: npt.NDArray[np.float64]  # (N, 2), NaN before the first fix
+    level_of_truth: npt.NDArray[np.float64]  # (N,) smallest credible level holding the truth
+    started: npt.NDArray[np.bool_]
+
+    def d_err(self, truth: npt.NDArray[np.float64]) -> float:
+        s = self.started
+        return float(np.mean(np.linalg.norm(self.mean_xy[s] - truth[s], axis=1)))
+
+    def credibility(self) -> dict[str, float]:
+        lv = self.level_of_truth[self.started]
+        return {str(c): float(np.mean(lv <= c)) for c in LEVELS}
+
+
+def motion_preset(run: QueryRun) -> SpfConfig:
+    """car or pedestrian process noise, from the traversal's own typical speed."""
+    dist = np.linalg.norm(np.diff(run.true_xy, axis=0), axis=1).sum()
+    duration = float(run.timestamp[-1] - run.timestamp[0]) or 1.0
+    return FILTER_PRESETS["car" if dist / duration > 3.0 else "pedestrian"]
+
+
+def run_filter(
+    run: QueryRun,
+    noise: NoiseFn,
+    config: SpfConfig,
+    gsf: bool,
+    method: str,
+    hdr_samples: int = 5000,
+) -> FilterRun:
+    """Feed a query run's fixes in time order; score the posterior after each frame."""
+    flt: SigmaPointFilter | GaussianSumFilter = (
+        GaussianSumFilter(GsfConfig(spf=config)) if gsf else SigmaPointFilter(config)
+    )
+    n = len(run.status)
+    mean = np.full((n, 2), np.nan)
+    level = np.ones(n)
+    started = np.zeros(n, bool)
+    belief = None
+    for i in range(n):
+        t = float(run.timestamp[i])
+        if run.ok[i]:
+            err, mix = noise(i)
+            m = Measurement(t, run.fix_xy[i], err, mix if gsf else None)
+            if belief is None:
+                belief = flt.initialize(m, float(run.match_heading[i]))
+            else:
+                belief = flt.update(belief, m).posterior  # type: ignore[arg-type]
+        elif belief is not None:
+            belief = flt.predict(belief, t)  # type: ignore[arg-type]
+        if belief is None:
+            continue
+        started[i] = True
+        pos = belief_position(belief)
+        mean[i] = pos.mean if isinstance(pos, Gaussian) else pos.moment_matched().mean
+        level[i] = float(
+            np.asarray(credible_level(pos, run.true_xy[i], n_samples=hdr_samples)).reshape(-1)[0]
+        )
+    return FilterRun(method, mean, level, started)
+
+
+def _validation_errors(
+    ws: Workspace, database: Sequence[str], condition: str
+) -> npt.NDArray[np.float64]:
+    """Ego-frame errors of validation runs: database traversals of ``condition``, LOO."""
+    errs = []
+    same = [t for t in database if ws.bundle.info(t).condition == condition] or list(database)
+    for held in same:
+        rest = [t for t in database if t != held]
+        run = ws_query_run(ws, held, rest)
+        ok = np.flatnonzero(run.ok)
+        errs.append(
+            np.array([ego_error(run.fix_xy[i], run.true_xy[i], run.match_heading[i]) for i in ok])
+        )
+    return np.concatenate(errs) if errs else np.zeros((0, 2))
+
+
+def ws_query_run(
+    ws: Workspace, query: str, database: Sequence[str], corrupt: Any = None
+) -> QueryRun:
+    from app.services.crossval import query_run
+
+    return query_run(ws.localizer, ws.cache_dir, query, database, corrupt, ws.workers)
+
+
+def constant_noise(
+    run: QueryRun, cov_ego: npt.NDArray[np.float64], mix_ego: GaussianMixture | None
+) -> NoiseFn:
+    """Constant ego-frame noise rotated by each fix's matched heading."""
+
+    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None]:
+        R = rotation(float(run.match_heading[i]))
+        g = Gaussian(np.zeros(2), R @ cov_ego @ R.T)
+        if mix_ego is None:
+            return g, None
+        means = mix_ego.means @ R.T
+        covs = np.einsum("ij,kjl,ml->kim", R, mix_ego.covs, R)
+        return g, GaussianMixture(mix_ego.weights, means, covs)
+
+    return noise
+
+
+def tune_constant_cov(
+    ws: Workspace, database: Sequence[str], condition: str, config: SpfConfig
+) -> tuple[npt.NDArray[np.float64], GaussianMixture]:
+    """Per-condition constant covariance (scale tuned on validation d_err) and mixture."""
+    from sklearn.mixture import GaussianMixture as SkGmm
+
+    errs = _validation_errors(ws, database, condition)
+    base = np.cov(errs.T) + 0.25 * np.eye(2) if len(errs) > 2 else np.eye(2)
+    same = [t for t in database if ws.bundle.info(t).condition == condition] or list(database)
+    held = same[0]
+    val = ws_query_run(ws, held, [t for t in database if t != held])
+    best = min(
+        SCALE_GRID,
+        key=lambda s: run_filter(
+            val, constant_noise(val, s * base, None), config, False, "tune"
+        ).d_err(val.true_xy),
+    )
+    k = min(3, max(1, len(errs) // 10))
+    sk = SkGmm(k, covariance_type="full", reg_covar=0.25, random_state=0).fit(errs)
+    mix = GaussianMixture(sk.weights_ / sk.weights_.sum(), sk.means_, sk.covariances_)
+    return best * base, mix
+
+
+def model_noise(
+    run: QueryRun, models: dict[str, Any], conditions: Sequence[str | None], kind: str
+) -> NoiseFn:
+    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None]:
+        model = models[str(run.match_traversal[i])]
+        u = model.predict(int(run.n_kpm[i]), float(run.match_heading[i]), kind=kind,
+                          group=model.group_for(conditions[i]))  # fmt: skip
+        return u.as_gaussian(), u.mixture
+
+    return noise
+
+
+def evaluate_filters(
+    bundle_root: Path,
+    queries: Sequence[str],
+    corrupt: str | None = None,
+    out_dir: Path | None = None,
+    config: ErrorModelConfig | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """``credloc evaluate filters``: the four methods on each held-out query traversal."""
+    bundle = open_bundle(bundle_root, require=("features", "index"))
+    database = [t for t in bundle.traversal_names("database") if t not in queries]
+    if len(database) < 2:
+        raise ValueError("need at least two database traversals besides the queries")
+    ws = Workspace.open(bundle, list(database) + list(queries))
+    models = fit_error_models(ws.pair_records(database), config or ErrorModelConfig())
+    clf = fit_condition_classifier(bundle, database, ws.cache_dir)
+    report: dict[str, Any] = {}
+    tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
+    for q in queries:
+        run = ws_query_run(ws, q, database, _corruption(bundle, q, corrupt, seed))
+        spf_cfg = motion_preset(run)
+        est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
+        cov_c, mix_c = tune_constant_cov(ws, database, bundle.info(q).condition, spf_cfg)
+        runs = [
+            run_filter(run, constant_noise(run, cov_c, None), spf_cfg, False, METHODS[0]),
+            run_filter(run, model_noise(run, models, est, "gaussian"), spf_cfg, False, METHODS[1]),
+            run_filter(run, constant_noise(run, cov_c, mix_c), spf_cfg, True, METHODS[2]),
+            run_filter(run, model_noise(run, models, est, "gmm"), spf_cfg, True, METHODS[3]),
+        ]
+        report[q] = {
+            r.method: {"d_err_m": r.d_err(run.true_xy), "credibility": r.credibility()}
+            for r in runs
+        }
+        report[q]["measurement"] = _measurement_stats(run)
+        tracks[q] = (run, runs)
+    if out_dir is not None:
+        from app.services.filter_report import write_filter_artifacts
+
+        write_filter_artifacts(report, tracks, Path(out_dir), bundle, corrupt)
+    return report
+
+
+def _measurement_stats(run: QueryRun) -> dict[str, Any]:
+    ok = run.ok
+    err = np.linalg.norm(run.fix_xy[ok] - run.true_xy[ok], axis=1)
+    return {
+        "n_frames": int(len(ok)),
+        "fix_rate": float(ok.mean()),
+        "mean_error_m": float(err.mean()) if err.size else float("nan"),
+        "corrupted_fraction": float(run.corrupted.mean()),
+        "condition": run.query_condition,
+    }
+
+
+def _corruption(bundle: Any, query: str, kind: str | None, seed: int) -> Any:
+    if kind is None:
+        return None
+    from app.sim.corruptions import choose_segments, corrupt_image
+
+    n = len(bundle.table(query))
+    idx = choose_segments(n, fraction=0.05, seed=seed)
+    return (kind, idx, lambda img, i: corrupt_image(img, kind, seed=seed * 100003 + int(i)))

@@ -1,0 +1,87 @@
+"""Filter-evaluation artifacts: the paper's Table II in markdown and trajectory PNGs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from app.storage.atomic import atomic_write_json  # noqa: E402
+
+METHOD_NAMES = {
+    "baseline+spf": "Baseline+SPF",
+    "gaussian+spf": "Gaussian+SPF",
+    "baseline+gsf": "Baseline+GSF",
+    "gmm+gsf": "GMM+GSF",
+}
+
+
+def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
+    """Rows: methods; per query traversal: d_err (m) and credibility 68/95/99.7 (%)."""
+    queries = list(report)
+    head = "| Method | " + " | ".join(
+        f"{q} ({report[q]['measurement']['condition']}) d_err (m) | cov-credibility (%)"
+        for q in queries
+    )
+    lines = [
+        f"Measurements{' with ' + corrupt + ' corruption' if corrupt else ''} — mean measurement error: "
+        + " / ".join(f"{report[q]['measurement']['mean_error_m']:.2f} m" for q in queries),
+        "",
+        head + " |",
+        "|---|" + "---:|---|" * len(queries),
+    ]
+    for key, name in METHOD_NAMES.items():
+        cells = []
+        for q in queries:
+            r = report[q][key]
+            cred = " / ".join(f"{100 * r['credibility'][c]:.1f}" for c in ("0.68", "0.95", "0.997"))
+            cells.append(f"{r['d_err_m']:.2f} | {cred}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _ellipse(mean: np.ndarray, cov: np.ndarray, k2: float) -> np.ndarray:
+    w, v = np.linalg.eigh(cov)
+    t = np.linspace(0, 2 * np.pi, 40)
+    circle = np.stack([np.cos(t), np.sin(t)], axis=1)
+    return mean + (circle * np.sqrt(np.maximum(w, 0) * k2)) @ v.T
+
+
+def trajectory_png(path: Path, run: Any, runs: list[Any], title: str) -> None:
+    fig, axes = plt.subplots(1, len(runs), figsize=(4.5 * len(runs), 4.5), squeeze=False)
+    for ax, fr in zip(axes[0], runs, strict=True):
+        ax.plot(run.true_xy[:, 0], run.true_xy[:, 1], color="0.2", lw=1, label="truth")
+        ok = run.ok
+        ax.scatter(run.fix_xy[ok, 0], run.fix_xy[ok, 1], s=3, color="tab:orange", label="fixes")
+        if run.corrupted.any():
+            c = run.corrupted & ok
+            ax.scatter(run.fix_xy[c, 0], run.fix_xy[c, 1], s=6, color="tab:red", label="corrupted")
+        s = fr.started
+        ax.plot(fr.mean_xy[s, 0], fr.mean_xy[s, 1], color="tab:blue", lw=1, label="posterior mean")
+        ax.set_title(f"{METHOD_NAMES.get(fr.method, fr.method)}")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_filter_artifacts(
+    report: dict[str, Any], tracks: dict[str, Any], out_dir: Path, bundle: Any, corrupt: str | None
+) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = corrupt or "clean"
+    (out_dir / f"filters_{tag}.md").write_text(table_markdown(report, corrupt))
+    atomic_write_json(out_dir / f"filters_{tag}.json", report)
+    for q, (run, runs) in tracks.items():
+        trajectory_png(
+            out_dir / f"trajectory_{q}_{tag}.png", run, runs, f"{bundle.manifest.name}: {q} ({tag})"
+        )
