@@ -98,3 +98,20 @@ def redis_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RedisServ
     server.start()
     yield server
     server.stop()
+
+
+@pytest.fixture(scope="session")
+def gardens_point_map(gardens_point_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Gardens Point with features, indexes and one error-model version: a servable map.
+
+    Built once per test session (XFeat over 360 images, then the cross-validation);
+    tests that change the map copy it first.
+    """
+    from app.services.errormodels import build_error_models
+    from app.services.mapbuild import build_map
+
+    out = tmp_path_factory.mktemp("gpmap") / "gardens_point"
+    shutil.copytree(gardens_point_bundle, out)
+    build_map(out, progress=False)
+    build_error_models(out, self_check=False)
+    return out

@@ -245,10 +245,15 @@ def _measurement_stats(run: QueryRun) -> dict[str, Any]:
 
 
 def _corruption(bundle: Any, query: str, kind: str | None, seed: int) -> Any:
+    """(name, frames, fn) for crossval.query_run: ~5 % of frames along a few stretches."""
     if kind is None:
         return None
-    from app.sim.corruptions import choose_segments, corrupt_image
+    from app.sim.corruptions import CORRUPTIONS, choose_segments
 
-    n = len(bundle.table(query))
-    idx = choose_segments(n, fraction=0.05, seed=seed)
-    return (kind, idx, lambda img, i: corrupt_image(img, kind, seed=seed * 100003 + int(i)))
+    name = {"saltpepper": "salt_pepper"}.get(kind, kind)
+    if name not in CORRUPTIONS:
+        raise ValueError(f"unknown corruption {kind!r}; choose blur or saltpepper")
+    apply = CORRUPTIONS[name]
+    idx = choose_segments(len(bundle.table(query)), fraction=0.05, seed=seed)
+    # the same per-frame seeding as sim.corruptions.corrupt_frames
+    return (name, idx, lambda img, i: apply(img, np.random.default_rng([seed, int(i)])))

@@ -15,9 +15,9 @@ from tests.conftest import free_port, wait_for_port
 
 
 @pytest.mark.realdata
-def test_serve_answers_health(gardens_point_bundle: Path) -> None:
+def test_serve_answers_health(gardens_point_map: Path) -> None:
     port = free_port()
-    env = dict(os.environ, CREDLOC_MAP_DIR=str(gardens_point_bundle))
+    env = dict(os.environ, CREDLOC_MAP_DIR=str(gardens_point_map))
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
         env=env,

@@ -12,8 +12,8 @@ from app.main import create_app
 
 
 @pytest.fixture
-def client(gardens_point_bundle: Path):
-    with TestClient(create_app(Settings(map_dir=gardens_point_bundle))) as c:
+def client(gardens_point_map: Path):
+    with TestClient(create_app(Settings(map_dir=gardens_point_map))) as c:
         yield c
 
 

@@ -21,9 +21,15 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz")
 async def readyz(request: Request) -> Any:
-    """Readiness: the map is loaded."""
-    ready = getattr(request.app.state, "runtime", None) is not None
-    body = {"status": "ready" if ready else "not_ready", "map": ready}
+    """Readiness: the map and its error models are loaded."""
+    runtime = getattr(request.app.state, "runtime", None)
+    models = runtime.models if runtime is not None else None
+    ready = runtime is not None and models is not None
+    body = {
+        "status": "ready" if ready else "not_ready",
+        "map": runtime is not None,
+        "error_models": models.version if models is not None else None,
+    }
     return JSONResponse(body, status_code=200 if ready else 503)
 
 

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import SessionsDep
+from app.api.deps import RuntimeDep, SessionsDep, SettingsDep
 from app.api.schemas import FixIn, OdometryIn, SessionCreate, SessionOut
+from app.api.uploads import read_image, require_multipart
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
 from app.storage.sessions import SessionRecord
@@ -84,3 +85,76 @@ async def post_fix(session_id: str, fix: FixIn, sessions: SessionsDep) -> dict[s
         sessions.apply_fix, session_id, m, fix.heading, odo, fix_info
     )
     return {"session_id": record.id, "revision": record.revision, **out}
+
+
+def frame_measurement(
+    located: Any, record_filter: str, model: str | None, timestamp: float
+) -> Measurement | None:
+    """The session's measurement from a located frame, with the error model it asked for."""
+    m = located.measurement(timestamp)
+    if m is None:
+        return None
+    kind = model or ("gmm" if record_filter == "gsf" else "gaussian")
+    if kind == "gaussian":
+        return Measurement(m.timestamp, m.position, m.error, None, m.source)
+    if m.error_mixture is None:
+        return m
+    error = m.error if record_filter == "gsf" else m.error_mixture.moment_matched()
+    return Measurement(m.timestamp, m.position, error, m.error_mixture, m.source)
+
+
+def process_frame(
+    sessions: Any,
+    runtime: Any,
+    session_id: str,
+    data: bytes,
+    timestamp: float,
+    odo: Odometry | None,
+) -> dict[str, Any]:
+    """Localize a frame and fuse it into the session (runs in a worker thread)."""
+    from app.services.locate import located_to_dict
+
+    record = sessions.get(session_id)
+    located = runtime.locate.locate(data)
+    fix = located_to_dict(located)
+    m = frame_measurement(located, record.filter, record.options.get("model"), timestamp)
+    heading = located.result.winner.pose.heading if located.result.winner else None
+    if m is None:
+        new, out = sessions.apply_no_fix(session_id, timestamp, odo, fix)
+    else:
+        new, out = sessions.apply_fix(session_id, m, heading, odo, fix)
+    return {"session_id": new.id, "revision": new.revision, "located": located, **out}
+
+
+@router.post("/{session_id}/frames")
+async def post_frame(
+    session_id: str,
+    request: Request,
+    sessions: SessionsDep,
+    runtime: RuntimeDep,
+    settings: SettingsDep,
+    image: Annotated[UploadFile, File(description="the camera frame")],
+    timestamp: Annotated[float, Form(allow_inf_nan=False, description="capture time (s)")],
+    speed: Annotated[float | None, Form(allow_inf_nan=False)] = None,
+    speed_std: Annotated[float, Form(gt=0)] = 0.5,
+    yaw_rate: Annotated[float | None, Form(allow_inf_nan=False)] = None,
+    yaw_rate_std: Annotated[float, Form(gt=0)] = 0.05,
+) -> dict[str, Any]:
+    """Localize a frame and fuse it into the session's filter; returns fix and posterior."""
+    require_multipart(request.headers.get("content-type"))
+    data = await read_image(image, settings.limits.content_types)
+    odo = odometry_of(
+        OdometryIn(speed=speed, speed_std=speed_std, yaw_rate=yaw_rate, yaw_rate_std=yaw_rate_std),
+        timestamp,
+    )
+    runtime.maybe_follow_current()
+    out = await run_in_threadpool(
+        process_frame, sessions, runtime, session_id, data, timestamp, odo
+    )
+    located = out.pop("located")
+    metrics = request.app.state.metrics
+    metrics.observe_stages(located.timings_ms)
+    metrics.observe_localization(
+        located.result.status, located.result.winner.n_kpm if located.result.winner else None
+    )
+    return out

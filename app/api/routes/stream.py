@@ -1,0 +1,120 @@
+"""WebSocket frame stream for a session: JSON header + binary image, one reply per frame.
+
+Protocol: the client sends a text message ``{"timestamp": t, "odometry": {...}?}``
+followed by a binary message with the encoded image. Each frame gets exactly one
+reply, in order: ``{"type": "posterior", "seq", ...}`` or ``{"type": "error", "seq",
+"error": {...}}``. Frames wait in a bounded queue; a frame that arrives when it is
+full is answered at once with ``{"type": "overflow", ...}`` (the client is told, the
+frame is not silently lost) and not processed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from app.api.errors import ApiError, error_body
+from app.api.routes.sessions import odometry_of, process_frame
+from app.api.schemas import OdometryIn
+from app.domain.errors import CredlocError
+
+router = APIRouter()
+log = logging.getLogger("credloc.stream")
+
+
+def _error_reply(seq: int, exc: Exception) -> dict[str, Any]:
+    if isinstance(exc, CredlocError):
+        return {"type": "error", "seq": seq, **error_body(exc.code, exc.message, exc.detail)}
+    if isinstance(exc, ApiError):
+        return {"type": "error", "seq": seq, **error_body(exc.code, exc.message, exc.detail)}
+    if isinstance(exc, ValidationError | ValueError | KeyError):
+        return {"type": "error", "seq": seq, **error_body("invalid_frame", str(exc))}
+    log.exception("frame %d failed", seq)
+    return {
+        "type": "error",
+        "seq": seq,
+        **error_body("internal_error", "frame failed; see the server log"),
+    }
+
+
+def _header(text: str) -> tuple[float, Any]:
+    head = json.loads(text)
+    if not isinstance(head, dict) or "timestamp" not in head:
+        raise ValueError("a frame header is a JSON object with a 'timestamp'")
+    t = float(head["timestamp"])
+    if t != t or t in (float("inf"), float("-inf")):
+        raise ValueError("timestamp must be finite")
+    odo = OdometryIn(**head["odometry"]) if head.get("odometry") else None
+    return t, odometry_of(odo, t)
+
+
+@router.websocket("/v1/sessions/{session_id}/stream")
+async def stream(websocket: WebSocket, session_id: str) -> None:
+    app = websocket.app
+    sessions, runtime = app.state.sessions, app.state.runtime
+    await websocket.accept()
+    try:
+        await run_in_threadpool(sessions.get, session_id)
+    except CredlocError as exc:
+        await websocket.send_json(_error_reply(0, exc))
+        await websocket.close(code=4404)
+        return
+    queue: asyncio.Queue[tuple[int, float, Any, bytes] | None] = asyncio.Queue(
+        app.state.settings.sessions.ws_queue
+    )
+    send_lock = asyncio.Lock()
+
+    async def send(msg: dict[str, Any]) -> None:
+        async with send_lock:
+            await websocket.send_json(msg)
+
+    async def worker() -> None:
+        while (item := await queue.get()) is not None:
+            seq, t, odo, data = item
+            try:
+                out = await run_in_threadpool(
+                    process_frame, sessions, runtime, session_id, data, t, odo
+                )
+                located = out.pop("located")
+                app.state.metrics.observe_stages(located.timings_ms)
+                await send({"type": "posterior", "seq": seq, **out})
+            except Exception as exc:  # one bad frame must not end the stream
+                await send(_error_reply(seq, exc))
+
+    task = asyncio.create_task(worker())
+    seq = 0
+    header: tuple[float, Any] | None = None
+    try:
+        while True:
+            msg = await websocket.receive()
+            if msg["type"] == "websocket.disconnect":
+                break
+            if msg.get("text") is not None:
+                seq += 1
+                try:
+                    header = _header(msg["text"])
+                except (ValueError, ValidationError) as exc:
+                    header = None
+                    await send(_error_reply(seq, exc))
+                continue
+            if header is None:
+                await send(_error_reply(seq, ValueError("send the JSON header before each image")))
+                continue
+            (t, odo), header = header, None
+            try:
+                queue.put_nowait((seq, t, odo, msg.get("bytes") or b""))
+            except asyncio.QueueFull:
+                app.state.metrics.ws_overflow.inc()
+                await send({"type": "overflow", "seq": seq, "timestamp": t,
+                            "message": f"server queue full ({queue.maxsize} frames): frame not processed, slow down"})  # fmt: skip
+    except WebSocketDisconnect:
+        pass
+    finally:
+        # the client is gone: frames still queued cannot be answered
+        task.cancel()

@@ -1,0 +1,182 @@
+"""A located-with-uncertainty answer for one image: localize, then apply the error model.
+
+This is what ``POST /v1/localize`` and session frames call. It decodes once (colour,
+because the condition classifier looks at colour statistics), localizes with the
+``Localizer`` and asks the served :class:`ErrorModelSet` for the fix's uncertainty:
+the Gaussian (covariance in the map frame + bounds sigma_c) and the GMM (components
+in the map frame + HDR levels), from the matched traversal's model and the bin of its
+n_kpm, conditioned on the query's estimated condition.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from app.domain.error_model.base import Uncertainty
+from app.domain.errors import InvalidInput, ModelNotReady
+from app.domain.imageio import ImageLimits, decode_image
+from app.domain.types import LocalizationResult, Measurement, wrap_angle
+from app.services.errormodels import ErrorModelSet
+from app.services.localization import Localizer, result_to_dict
+
+DEFAULT_LEVELS = (0.68, 0.95, 0.997)
+HEADING_HINT_TOLERANCE = math.radians(60.0)
+
+
+@dataclass(frozen=True)
+class Located:
+    """A localization result with its uncertainty (None for a no-fix)."""
+
+    result: LocalizationResult
+    gaussian: Uncertainty | None
+    gmm: Uncertainty | None
+    condition: str | None
+    condition_probabilities: dict[str, float]
+    error_model_version: str | None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def measurement(self, timestamp: float) -> Measurement | None:
+        """The filter's input: Gaussian error from the Gaussian model, mixture from the GMM."""
+        w = self.result.winner
+        if w is None or self.gaussian is None:
+            return None
+        mixture = self.gmm.mixture if self.gmm is not None else None
+        source = {"traversal": w.traversal, "image_id": w.image_id, "n_kpm": w.n_kpm,
+                  "bin": self.gaussian.bin_index, "error_model_version": self.error_model_version}  # fmt: skip
+        return Measurement(timestamp, w.pose.xy, self.gaussian.as_gaussian(), mixture, source)
+
+
+class LocateService:
+    def __init__(
+        self, localizer: Localizer, models: ErrorModelSet | None, limits: ImageLimits
+    ) -> None:
+        self.localizer = localizer
+        self.models = models
+        self.limits = limits
+
+    def with_models(self, models: ErrorModelSet) -> LocateService:
+        return LocateService(self.localizer, models, self.limits)
+
+    def locate(
+        self,
+        data: bytes,
+        levels: Sequence[float] = DEFAULT_LEVELS,
+        radius: float | None = None,
+        heading_hint: float | None = None,
+    ) -> Located:
+        models = self.models
+        if models is None:
+            raise ModelNotReady(
+                "no error models are loaded: run `credloc build-error-models` on the map"
+            )
+        t0 = time.perf_counter()
+        image = decode_image(data, self.limits)
+        decode_ms = (time.perf_counter() - t0) * 1000.0
+        result = self.localizer.localize_image(image)
+        result = replace(result, timings_ms={**result.timings_ms, "decode": round(decode_ms, 3)})
+        if heading_hint is not None:
+            result = _apply_heading_hint(result, heading_hint, self.localizer.config.inlier_floor)
+        t = time.perf_counter()
+        condition, probs = models.estimate_condition(image)
+        g = m = None
+        if result.winner is not None:
+            w = result.winner
+            try:
+                g = models.predict(
+                    w.traversal, w.n_kpm, w.pose.heading, condition, "gaussian", levels, radius
+                )
+                if models.models[w.traversal].gmm is not None:
+                    m = models.predict(
+                        w.traversal, w.n_kpm, w.pose.heading, condition, "gmm", levels, radius
+                    )
+            except ValueError as exc:  # a level that is not on the fitted grid
+                raise InvalidInput(str(exc)) from exc
+        timings = {**result.timings_ms, "uncertainty": round((time.perf_counter() - t) * 1000.0, 3)}
+        timings["total"] = round((time.perf_counter() - t0) * 1000.0, 3)
+        return Located(result, g, m, condition, probs, models.version, timings)
+
+
+def _apply_heading_hint(result: LocalizationResult, hint: float, floor: int) -> LocalizationResult:
+    """Keep only candidates facing within 60 degrees of the hint (routes driven both ways)."""
+    keep = tuple(
+        c
+        for c in result.candidates
+        if abs(float(wrap_angle(c.pose.heading - hint))) <= HEADING_HINT_TOLERANCE
+    )
+    if keep and keep[0].n_kpm >= floor:
+        return replace(result, status="ok", winner=keep[0], candidates=keep, reason=None)
+    reason = result.reason or "no verified candidate faces within 60 degrees of the heading hint"
+    return replace(result, status="no_fix", winner=None, candidates=keep, reason=reason)
+
+
+def uncertainty_dict(u: Uncertainty | None) -> dict[str, Any] | None:
+    if u is None:
+        return None
+    out: dict[str, Any] = {
+        "bin": {"index": u.bin_index, "n_kpm_range": [u.bin_edges[0], _finite(u.bin_edges[1])]},
+        "levels": {
+            str(c): {
+                "bound_m": None if u.bounds is None else _finite(float(u.bounds[i])),
+                "equivalent_radius_m": _finite(float(u.equivalent_radii[i])),
+                "status": u.status[i],
+            }
+            for i, c in enumerate(u.levels.tolist())
+        },
+        "provenance": u.provenance.as_dict(),
+    }
+    if u.radius is not None:
+        out["p_within_radius"] = {"radius_m": u.radius, "probability": u.prob_within}
+    return out
+
+
+def located_to_dict(loc: Located) -> dict[str, Any]:
+    """The /v1/localize reply: the CLI's fields plus uncertainty, condition, versions."""
+    out = result_to_dict(loc.result)
+    out["timings_ms"] = loc.timings_ms
+    out["error_model_version"] = loc.error_model_version
+    out["condition"] = {"estimated": loc.condition, "probabilities": loc.condition_probabilities}
+    g, m = loc.gaussian, loc.gmm
+    if g is None:
+        out["uncertainty"] = None
+        return out
+    out["n_kpm_bin"] = {
+        "index": g.bin_index,
+        "n_kpm_range": [g.bin_edges[0], _finite(g.bin_edges[1])],
+    }
+    out["uncertainty"] = {
+        "covariance": g.covariance.tolist(),
+        "bounds_m": {
+            str(c): None if g.bounds is None else _finite(float(b))
+            for c, b in zip(
+                g.levels.tolist(), g.bounds if g.bounds is not None else [], strict=False
+            )
+        },  # fmt: skip
+        "insufficient_levels": [
+            str(c) for c, s in zip(g.levels.tolist(), g.status, strict=True) if s == "insufficient"
+        ],
+        "gmm": None
+        if m is None
+        else [
+            {"weight": float(w), "mean": mu.tolist(), "covariance": c.tolist()}
+            for w, mu, c in zip(m.mixture.weights, m.mixture.means, m.mixture.covs, strict=True)
+        ],
+        "gaussian_model": uncertainty_dict(g),
+        "gmm_model": uncertainty_dict(m),
+    }
+    if g.radius is not None:
+        out["uncertainty"]["p_within_radius"] = {
+            "radius_m": g.radius,
+            "gaussian": g.prob_within,
+            "gmm": None if m is None else m.prob_within,
+        }
+    return out
+
+
+def _finite(x: float) -> float | None:
+    return None if not np.isfinite(x) else float(x)
