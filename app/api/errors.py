@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -16,6 +17,8 @@ from app.domain.filters.config import FilterStateError
 from app.storage.bundle import BundleError
 
 log = logging.getLogger("credloc.api")
+# routes whose body is a multipart upload: anything else sent there is 415, not 422
+MULTIPART_PATHS = re.compile(r"/v1/localize|/v1/sessions/[^/]+/frames")
 
 STATUS_BY_ERROR: list[tuple[type[Exception], int]] = [
     (de.DecompressionBomb, 422),
@@ -65,7 +68,16 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse(error_body("map_unavailable", str(exc)), 503)
 
     @app.exception_handler(RequestValidationError)
-    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        ctype = request.headers.get("content-type", "")
+        if MULTIPART_PATHS.fullmatch(request.url.path) and not ctype.lower().startswith(
+            "multipart/form-data"
+        ):
+            return JSONResponse(
+                error_body("unsupported_media_type", "send the image as multipart/form-data in the field 'image'",
+                           {"content_type": ctype or None}),
+                415,
+            )  # fmt: skip
         detail = [
             {"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")}
             for e in exc.errors()

@@ -28,31 +28,36 @@ class BodyLimitMiddleware:
             await _send_413(send, int(length), self.max_bytes)
             return
         seen = 0
-        started = False
+        state = {"started": False, "refused": False}
 
         async def limited_receive() -> Message:
             nonlocal seen
+            if state["refused"]:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
-                    raise _TooLarge()
+                    # answer now and tell the app the client is gone: parsers that wrap
+                    # exceptions (form parsing gives 400) never see the oversized body
+                    state["refused"] = True
+                    if not state["started"]:
+                        state["started"] = True
+                        await _send_413(send, seen, self.max_bytes)
+                    return {"type": "http.disconnect"}
             return message
 
-        async def tracking_send(message: Message) -> None:
-            nonlocal started
-            started = started or message["type"] == "http.response.start"
+        async def guarded_send(message: Message) -> None:
+            if state["refused"]:
+                return  # the 413 went out; drop whatever the app answers to the disconnect
+            state["started"] = state["started"] or message["type"] == "http.response.start"
             await send(message)
 
         try:
-            await self.app(scope, limited_receive, tracking_send)
-        except _TooLarge:
-            if not started:
-                await _send_413(send, seen, self.max_bytes)
-
-
-class _TooLarge(Exception):
-    pass
+            await self.app(scope, limited_receive, guarded_send)
+        except Exception:
+            if not state["refused"]:
+                raise
 
 
 async def _send_413(send: Send, size: int, limit: int) -> None:

@@ -1,0 +1,123 @@
+"""WebSocket frame stream and Redis-backed sessions across app instances."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from app.config import SessionSettings, Settings
+from app.main import create_app
+from tests.conftest import free_port, wait_for_port
+
+
+def _frames(map_dir: Path, traversal: str, n: int) -> list[tuple[float, bytes]]:
+    from app.storage.bundle import open_bundle
+
+    b = open_bundle(map_dir)
+    t = b.table(traversal)
+    return [(float(t.timestamp[i]), b.image_path(traversal, i).read_bytes()) for i in range(n)]
+
+
+def test_stream_answers_every_frame_in_order(gardens_point_map: Path) -> None:
+    frames = _frames(gardens_point_map, "night_right", 12)
+    with TestClient(create_app(Settings(map_dir=gardens_point_map))) as c:
+        sid = c.post(
+            "/v1/sessions",
+            json={"vehicle_id": "walker", "filter": "gsf", "options": {"preset": "pedestrian"}},
+        ).json()["id"]
+        with c.websocket_connect(f"/v1/sessions/{sid}/stream") as ws:
+            for t, img in frames:
+                ws.send_text(json.dumps({"timestamp": t}))
+                ws.send_bytes(img)
+            replies = [ws.receive_json() for _ in frames]
+        assert [r["type"] for r in replies] == ["posterior"] * len(frames)
+        assert [r["seq"] for r in replies] == list(range(1, len(frames) + 1))
+        assert [r["revision"] for r in replies] == list(range(1, len(frames) + 1))
+        assert all(
+            r["timestamp"] == pytest.approx(t) for r, (t, _) in zip(replies, frames, strict=True)
+        )
+        assert c.get(f"/v1/sessions/{sid}").json()["n_frames"] == len(frames)
+
+
+def test_stream_reports_bad_frames_and_overflow(gardens_point_map: Path) -> None:
+    frames = _frames(gardens_point_map, "day_left", 6)
+    settings = Settings(map_dir=gardens_point_map, sessions=SessionSettings(ws_queue=1))
+    with TestClient(create_app(settings)) as c:
+        sid = c.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+        with c.websocket_connect(f"/v1/sessions/{sid}/stream") as ws:
+            ws.send_text("not json")
+            assert ws.receive_json()["error"]["code"] == "invalid_frame"
+            ws.send_text(json.dumps({"timestamp": 5.0}))
+            ws.send_bytes(b"garbage")
+            assert ws.receive_json()["error"]["code"] == "image_decode_error"
+            ws.send_text(json.dumps({"timestamp": 1.0}))  # older than nothing yet: fine
+            ws.send_bytes(frames[0][1])
+            assert ws.receive_json()["type"] == "posterior"
+            ws.send_text(json.dumps({"timestamp": 0.5}))  # older than the last frame
+            ws.send_bytes(frames[1][1])
+            assert ws.receive_json()["error"]["code"] == "session_conflict"
+            # a burst beyond the queue: every frame is answered, some with "overflow"
+            for k in range(5):
+                ws.send_text(json.dumps({"timestamp": 10.0 + k}))
+                ws.send_bytes(frames[k][1])
+            kinds = [ws.receive_json()["type"] for _ in range(5)]
+        assert "overflow" in kinds and "posterior" in kinds and len(kinds) == 5
+
+
+def test_stream_unknown_session(gardens_point_map: Path) -> None:
+    with TestClient(create_app(Settings(map_dir=gardens_point_map))) as c:
+        with c.websocket_connect("/v1/sessions/nope/stream") as ws:
+            assert ws.receive_json()["error"]["code"] == "unknown_session"
+
+
+def _serve(map_dir: Path, redis_url: str) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    env = dict(os.environ, CREDLOC_MAP_DIR=str(map_dir), CREDLOC_SESSION_STORE=redis_url)
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    wait_for_port(port, timeout=180, proc=proc)
+    return proc, f"http://127.0.0.1:{port}"
+
+
+@pytest.mark.redis
+@pytest.mark.slow
+def test_two_replicas_share_a_session_and_a_killed_one_loses_nothing(
+    gardens_point_map: Path, redis_server
+) -> None:
+    a, url_a = _serve(gardens_point_map, redis_server.url)
+    b, url_b = _serve(gardens_point_map, redis_server.url)
+    try:
+        sid = httpx.post(
+            f"{url_a}/v1/sessions", json={"vehicle_id": "car", "filter": "spf"}
+        ).json()["id"]
+        fix = {"position": {"x": 0.0, "y": 0.0}, "covariance": [[1, 0], [0, 1]], "heading": 0.0}
+        for k, url in enumerate([url_a, url_b, url_a, url_b]):
+            r = httpx.post(
+                f"{url}/v1/sessions/{sid}/fixes",
+                json={**fix, "timestamp": float(k), "position": {"x": 2.0 * k, "y": 0}},
+            )
+            assert r.status_code == 200 and r.json()["revision"] == k + 1
+        a.send_signal(signal.SIGKILL)  # replica A dies without a goodbye
+        a.wait(10)
+        got = httpx.get(f"{url_b}/v1/sessions/{sid}").json()
+        assert got["n_frames"] == 4 and got["revision"] == 4
+        a, url_a = _serve(gardens_point_map, redis_server.url)  # and comes back
+        r = httpx.post(
+            f"{url_a}/v1/sessions/{sid}/fixes",
+            json={**fix, "timestamp": 4.0, "position": {"x": 8.0, "y": 0}},
+        )
+        assert r.status_code == 200 and r.json()["revision"] == 5
+        stale = httpx.post(f"{url_b}/v1/sessions/{sid}/fixes", json={**fix, "timestamp": 3.5})
+        assert stale.status_code == 409
+    finally:
+        for p in (a, b):
+            p.terminate()
+            p.wait(30)
