@@ -34,10 +34,13 @@ def test_stream_answers_every_frame_in_order(gardens_point_map: Path) -> None:
             json={"vehicle_id": "walker", "filter": "gsf", "options": {"preset": "pedestrian"}},
         ).json()["id"]
         with c.websocket_connect(f"/v1/sessions/{sid}/stream") as ws:
-            for t, img in frames:
+            replies = []
+            for k, (t, img) in enumerate(frames):
                 ws.send_text(json.dumps({"timestamp": t}))
                 ws.send_bytes(img)
-            replies = [ws.receive_json() for _ in frames]
+                if k >= 3:  # keep at most 4 frames in flight, well inside the queue
+                    replies.append(ws.receive_json())
+            replies += [ws.receive_json() for _ in range(len(frames) - len(replies))]
         assert [r["type"] for r in replies] == ["posterior"] * len(frames)
         assert [r["seq"] for r in replies] == list(range(1, len(frames) + 1))
         assert [r["revision"] for r in replies] == list(range(1, len(frames) + 1))
