@@ -1,0 +1,95 @@
+"""simulate_bundle: deterministic bundles the storage layer opens, with sane ground truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.sim.presets import SIM_PRESETS, SimPreset, simulate_bundle
+from app.sim.world import build_route
+from app.storage.bundle import BundleError, open_bundle
+
+
+def _contents(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "manifest.json"
+    }
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("tiny") / "bundle"
+    simulate_bundle("tiny", root, seed=0, progress=False, workers=1)
+    return root
+
+
+def test_same_seed_same_bytes_for_any_number_of_workers(tiny_bundle: Path, tmp_path: Path) -> None:
+    simulate_bundle("tiny", tmp_path / "again", seed=0, progress=False, workers=2)
+    first, again = _contents(tiny_bundle), _contents(tmp_path / "again")
+    assert first.keys() == again.keys()
+    assert len([k for k in first if k.endswith(".jpg")]) == 18
+    assert all(first[k] == again[k] for k in first)
+
+
+def test_other_seed_other_bytes(tiny_bundle: Path, tmp_path: Path) -> None:
+    simulate_bundle("tiny", tmp_path / "other", seed=1, progress=False, workers=1)
+    first, other = _contents(tiny_bundle), _contents(tmp_path / "other")
+    assert sum(first[k] != other.get(k) for k in first) == len(first)
+
+
+def test_bundle_opens_with_manifest_and_ground_truth(tiny_bundle: Path) -> None:
+    bundle = open_bundle(tiny_bundle)
+    m = bundle.manifest
+    assert [(t.name, t.condition, t.role) for t in m.traversals] == [
+        ("sunny_1", "sunny", "database"),
+        ("snow_1", "snow", "database"),
+        ("q_night", "night", "query"),
+    ]
+    assert m.camera is not None and m.camera["fx"] == 500.0 and m.camera["width"] == 640.0
+    for name, offset in m.source["misalignment_m"].items():
+        assert 0.1 <= np.hypot(*offset) <= 1.0, name
+    table = bundle.table("q_night")
+    assert len(table) == 6 and table.speed is not None and table.yaw_rate is not None
+    assert bundle.image_path("q_night", 0).read_bytes()[:2] == b"\xff\xd8"  # JPEG
+
+
+def test_existing_bundle_is_not_overwritten_by_accident(tiny_bundle: Path) -> None:
+    with pytest.raises(BundleError, match="already exists"):
+        simulate_bundle("tiny", tiny_bundle, progress=False, workers=1)
+
+
+def _check_follows_route(root: Path, preset: SimPreset) -> None:
+    bundle = open_bundle(root)
+    src = bundle.manifest.source
+    route = build_route(preset.world)
+    assert len(bundle.traversal_names("database")) == 5
+    assert len(bundle.traversal_names("query")) == 2
+    for table in bundle.tables():
+        lane = src["lateral_offset_m"][table.name]
+        true_xy = table.positions - np.asarray(src["misalignment_m"][table.name])
+        _, lateral = route.project(true_xy, step=0.1)
+        assert np.max(np.abs(lateral - lane)) < 0.3  # the lane, give or take the wander
+        _, recorded = route.project(table.positions, step=0.1)
+        assert np.max(np.abs(recorded - lane)) < 1.3  # plus the alignment error
+        step = np.hypot(*np.diff(table.positions, axis=0).T)
+        assert 0.95 < np.mean(step) < 1.05 and step.max() < 1.7
+
+
+def test_demo_start_follows_the_route(tmp_path: Path) -> None:
+    preset = replace(SIM_PRESETS["demo"], max_frames=12)
+    simulate_bundle(preset, tmp_path / "demo", progress=False, workers=1)
+    _check_follows_route(tmp_path / "demo", preset)
+
+
+@pytest.mark.slow
+def test_whole_demo_bundle(tmp_path: Path) -> None:
+    # ~50 s on two cores; its time budget (60 s) is measured by bench/simulate.py
+    simulate_bundle("demo", tmp_path / "demo", progress=False, workers=2)
+    _check_follows_route(tmp_path / "demo", SIM_PRESETS["demo"])
+    bundle = open_bundle(tmp_path / "demo")
+    assert all(len(t) > 280 for t in bundle.tables())
