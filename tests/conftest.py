@@ -115,3 +115,17 @@ def gardens_point_map(gardens_point_bundle: Path, tmp_path_factory: pytest.TempP
     build_map(out, progress=False)
     build_error_models(out, self_check=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def sim_tiny_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The simulator's ``tiny`` preset, built and with error models (no shared data needed)."""
+    from app.services.errormodels import build_error_models
+    from app.services.mapbuild import build_map
+    from app.sim.presets import simulate_bundle
+
+    out = tmp_path_factory.mktemp("simtiny") / "tiny"
+    simulate_bundle("tiny", out, seed=0, progress=False, workers=1)
+    build_map(out, progress=False)
+    build_error_models(out, self_check=False)
+    return out

@@ -157,7 +157,15 @@ class SessionService:
             _check_order(old, timestamp)
             config, belief = self._load(old)
             if belief is None:
-                out.update({"posterior": None, "update": None, "fix": fix, "restarted": False})
+                out.update(
+                    {
+                        "timestamp": timestamp,
+                        "posterior": None,
+                        "update": None,
+                        "fix": fix,
+                        "restarted": False,
+                    }
+                )
                 return replace(
                     old, last_timestamp=timestamp, n_frames=old.n_frames + 1, last=dict(out)
                 )

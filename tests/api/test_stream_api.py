@@ -124,3 +124,20 @@ def test_two_replicas_share_a_session_and_a_killed_one_loses_nothing(
         for p in (a, b):
             p.terminate()
             p.wait(30)
+
+
+def test_replay_a_simulated_query_traversal(sim_tiny_map: Path) -> None:
+    """The simulator's held-out query traversal streamed frame by frame: one posterior each."""
+    frames = _frames(sim_tiny_map, "q_night", 6)
+    with TestClient(create_app(Settings(map_dir=sim_tiny_map))) as c:
+        sid = c.post("/v1/sessions", json={"vehicle_id": "sim-car", "filter": "spf"}).json()["id"]
+        with c.websocket_connect(f"/v1/sessions/{sid}/stream") as ws:
+            replies = []
+            for t, img in frames:
+                ws.send_text(json.dumps({"timestamp": t, "odometry": {"speed": 10.0}}))
+                ws.send_bytes(img)
+                replies.append(ws.receive_json())
+    assert [r["type"] for r in replies] == ["posterior"] * len(frames)
+    assert [r["seq"] for r in replies] == list(range(1, len(frames) + 1))
+    assert [r["timestamp"] for r in replies] == pytest.approx([t for t, _ in frames])
+    assert all(r["fix"]["status"] in ("ok", "no_fix") for r in replies)
