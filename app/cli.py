@@ -134,6 +134,7 @@ def cmd_build_error_models(args: argparse.Namespace) -> int:
         config=_error_model_config(args),
         progress=_progress_printer(args.progress_json, "cross-validation"),
         self_check=not args.no_self_check,
+        pair_stride=args.pair_stride,
     )
     if args.progress_json:
         print(json.dumps({"event": "done", "version": result["version"]}), flush=True)
@@ -156,13 +157,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             Path(args.bundle), args.queries, config=_error_model_config(args),
             out_dir=Path(args.out) if args.out else None,
             progress=None if args.json else _progress_printer(False, "cross-validation"),
+            pair_stride=args.pair_stride,
         )  # fmt: skip
     else:
         from app.services.eval_filters import evaluate_filters
 
         report = evaluate_filters(
             Path(args.bundle), args.queries, corrupt=args.corrupt,
-            out_dir=Path(args.out) if args.out else None,
+            out_dir=Path(args.out) if args.out else None, pair_stride=args.pair_stride,
         )  # fmt: skip
     _print_json(report) if args.json else print(json.dumps(report, indent=1))
     return 0
@@ -182,18 +184,36 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def ensure_demo_map(map_dir: Path) -> None:
-    """Build the built-in demo map (simulated) when it is not there yet."""
-    from app.storage.bundle import BundleError, open_bundle
+    """Make the built-in demo map servable: simulate, build, fit, each only if missing.
+
+    Every step is resumable, so an interrupted first start picks up where it stopped.
+    """
+    from app.services.errormodels import build_error_models
+    from app.services.mapbuild import build_map
+    from app.storage.bundle import BundleError, BundleNotFound, open_bundle
+    from app.storage.error_models import ErrorModelStore
 
     try:
-        open_bundle(map_dir)
-        return
-    except BundleError:
-        pass
-    from app.sim.presets import simulate_bundle
+        bundle = open_bundle(map_dir)
+    except BundleNotFound:
+        bundle = None
+    except BundleError as exc:  # partial simulation: start it again
+        log.warning("demo map at %s unusable (%s): simulating it again", map_dir, exc)
+        bundle = None
+    if bundle is None:
+        from app.sim.presets import simulate_bundle
 
-    log.warning("no demo map at %s: simulating one (takes about a minute)", map_dir)
-    simulate_bundle("demo", map_dir, seed=0, overwrite=True)
+        log.warning("no demo map at %s: simulating one (under a minute)", map_dir)
+        simulate_bundle("demo", map_dir, seed=0, overwrite=True)
+    try:
+        open_bundle(map_dir, require=("features", "index"))
+    except BundleError:
+        log.warning("demo map: extracting features and building indexes")
+        build_map(map_dir, progress=True)
+    bundle = open_bundle(map_dir, require=("features", "index"))
+    if ErrorModelStore(bundle.error_models_dir).current() is None:
+        log.warning("demo map: fitting error models (cross-validation of its traversals)")
+        build_error_models(map_dir, self_check=True)
 
 
 # -- parser ---------------------------------------------------------------------------
@@ -202,6 +222,15 @@ def _error_model_args(s: argparse.ArgumentParser) -> None:
                    help="db: model of m from pairs where m is the database; query: the paper's literal reading")  # fmt: skip
     s.add_argument("--grouping", choices=["pair_kind", "query_condition", "condition_pair", "none"],
                    default="pair_kind", help="what besides n_kpm the models condition on")  # fmt: skip
+    s.add_argument("--pair-stride", type=_positive_int, default=1,
+                   help="record every N-th frame of each query traversal (long traversals)")  # fmt: skip
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -288,11 +317,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from app.storage.importers import ImportErrorDetail
         from app.storage.tables import TableError
 
-        if (
-            isinstance(exc, CredlocError | BundleError | ImportErrorDetail | TableError)
-            and not args.verbose
-        ):
-            print(f"credloc {args.command}: error: {exc}", file=sys.stderr)
+        expected = (
+            CredlocError | BundleError | ImportErrorDetail | TableError | ValueError | KeyError
+        )
+        if isinstance(exc, expected) and not args.verbose:
+            message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+            print(f"credloc {args.command}: error: {message}", file=sys.stderr)
             return 2
         raise
 

@@ -87,7 +87,9 @@ def localizer_config(settings: Settings) -> LocalizerConfig:
 
 def image_limits(settings: Settings) -> ImageLimits:
     lim = settings.limits
-    return ImageLimits(max_bytes=lim.max_upload_bytes, max_pixels=lim.max_pixels, max_side=lim.max_side)
+    return ImageLimits(
+        max_bytes=lim.max_upload_bytes, max_pixels=lim.max_pixels, max_side=lim.max_side
+    )
 
 
 def session_defaults(settings: Settings) -> SessionDefaults:

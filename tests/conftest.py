@@ -101,18 +101,34 @@ def redis_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RedisServ
 
 
 @pytest.fixture(scope="session")
-def gardens_point_map(gardens_point_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Gardens Point with features, indexes and one error-model version: a servable map.
+def gardens_point_features(
+    gardens_point_bundle: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    """Gardens Point with features and indexes (XFeat over 360 images), built once.
 
-    Built once per test session (XFeat over 360 images, then the cross-validation);
-    tests that change the map copy it first.
+    Read-only for tests: copy it before changing anything.
     """
-    from app.services.errormodels import build_error_models
     from app.services.mapbuild import build_map
 
-    out = tmp_path_factory.mktemp("gpmap") / "gardens_point"
+    out = tmp_path_factory.mktemp("gpfeat") / "gardens_point"
     shutil.copytree(gardens_point_bundle, out)
     build_map(out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def gardens_point_map(
+    gardens_point_features: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    """Gardens Point with features, indexes and one error-model version: a servable map.
+
+    Built once per test session (features reused, then the cross-validation); tests
+    that change the map copy it first.
+    """
+    from app.services.errormodels import build_error_models
+
+    out = tmp_path_factory.mktemp("gpmap") / "gardens_point"
+    shutil.copytree(gardens_point_features, out)
     build_error_models(out, self_check=False)
     return out
 

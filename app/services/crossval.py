@@ -143,9 +143,12 @@ class QueryRun:
 
 def run_from_results(
     bundle: MapBundle, query: str, database: Sequence[str], results: Sequence[LocalizationResult],
-    corrupted: npt.NDArray[np.bool_] | None = None,
+    corrupted: npt.NDArray[np.bool_] | None = None, rows: npt.NDArray[np.int64] | None = None,
 ) -> QueryRun:  # fmt: skip
+    """``results[i]`` belongs to table row ``rows[i]`` (all rows in order by default)."""
     table = bundle.table(query)
+    if rows is not None:
+        table = table.subset(rows)
     n = len(results)
     fix = np.full((n, 2), np.nan)
     match_t = np.full(n, "", dtype=object)
@@ -169,9 +172,12 @@ def run_from_results(
 
 
 def _localize_stored_all(
-    localizer: Localizer, query: str, database: Sequence[str], workers: int
-) -> list[LocalizationResult]:
+    localizer: Localizer, query: str, database: Sequence[str], workers: int,
+    rows: npt.NDArray[np.int64] | None = None,
+) -> list[LocalizationResult]:  # fmt: skip
     ids = [str(i) for i in localizer.bundle.table(query).image_id]
+    if rows is not None:
+        ids = [ids[i] for i in rows]
 
     def one(image_id: str) -> LocalizationResult:
         return localizer.localize_stored(query, image_id, list(database))
@@ -182,14 +188,23 @@ def _localize_stored_all(
 
 
 def pair_run(
-    localizer: Localizer, cache_dir: Path, query: str, db: str, workers: int = 2
+    localizer: Localizer, cache_dir: Path, query: str, db: str, workers: int = 2, stride: int = 1
 ) -> QueryRun:
-    """Query traversal against one database traversal (cached per pair)."""
-    path = cache_dir / f"pair__{query}__{db}.npz"
+    """Query traversal against one database traversal (cached per pair).
+
+    ``stride`` > 1 localizes every stride-th query frame only: on long traversals
+    consecutive frames ~1 m apart give nearly the same error, so a stride of 2-3
+    keeps the records' distribution and divides the matching time.
+    """
+    if stride < 1:
+        raise ValueError(f"pair stride must be >= 1, got {stride}")
+    suffix = "" if stride == 1 else f"__s{stride}"
+    path = cache_dir / f"pair__{query}__{db}{suffix}.npz"
     if path.is_file():
         return QueryRun.load(path)
-    results = _localize_stored_all(localizer, query, [db], workers)
-    run = run_from_results(localizer.bundle, query, [db], results)
+    rows = np.arange(0, len(localizer.bundle.table(query)), stride)
+    results = _localize_stored_all(localizer, query, [db], workers, rows)
+    run = run_from_results(localizer.bundle, query, [db], results, rows=rows)
     run.save(path)
     return run
 
@@ -200,6 +215,7 @@ def collect_pair_records(
     cache_dir: Path,
     progress: Progress | None = None,
     workers: int = 2,
+    stride: int = 1,
 ) -> ErrorRecords:
     """Records of every ordered pair (q, m), q != m, of ``traversals``."""
     bundle = localizer.bundle
@@ -207,7 +223,8 @@ def collect_pair_records(
     pairs = [(q, m) for q in traversals for m in traversals if q != m]
     parts = []
     for k, (q, m) in enumerate(pairs):
-        parts.append(pair_run(localizer, cache_dir, q, m, workers).to_records(conditions))
+        run = pair_run(localizer, cache_dir, q, m, workers, stride)
+        parts.append(run.to_records(conditions))
         if progress is not None:
             progress(k + 1, len(pairs), f"{q} -> {m}")
     return ErrorRecords.concat(parts)
@@ -227,15 +244,17 @@ def query_run(
     database: Sequence[str],
     corrupt: tuple[str, npt.NDArray[np.int64], Corrupter] | None = None,
     workers: int = 2,
+    stride: int = 1,
 ) -> QueryRun:
     """A held-out traversal localized against ``database`` as the service would.
 
     ``corrupt`` = (name, frame indices, fn(image, index) -> image): those frames are
     decoded, corrupted and re-extracted; every other frame uses its stored features.
+    ``stride`` > 1 runs every stride-th frame only (summaries; filters need stride 1).
     """
     import cv2
 
-    tag = "clean" if corrupt is None else corrupt[0]
+    tag = ("clean" if corrupt is None else corrupt[0]) + ("" if stride == 1 else f"__s{stride}")
     path = cache_dir / f"run__{query}__{database_signature(database)}__{tag}.npz"
     if path.is_file():
         run = QueryRun.load(path)
@@ -254,8 +273,9 @@ def query_run(
         img = cv2.imread(str(localizer.bundle.image_path(query, i)), cv2.IMREAD_COLOR)
         return localizer.localize_image(corrupt[2](img, i), list(database))
 
+    rows = np.arange(0, n, stride)
     with ThreadPoolExecutor(max(1, workers), "credloc-qrun") as pool:
-        results = list(pool.map(one, range(n)))
-    run = run_from_results(localizer.bundle, query, database, results, bad)
+        results = list(pool.map(one, rows))
+    run = run_from_results(localizer.bundle, query, database, results, bad[rows], rows=rows)
     run.save(path)
     return run

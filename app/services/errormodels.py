@@ -144,11 +144,14 @@ class Workspace:
     localizer: Localizer
     cache_dir: Path
     workers: int = 2
+    stride: int = 1  # pair records (and self-check runs) use every stride-th query frame
 
     @classmethod
-    def open(cls, bundle: MapBundle, traversals: Sequence[str], workers: int = 2) -> Workspace:
+    def open(
+        cls, bundle: MapBundle, traversals: Sequence[str], workers: int = 2, stride: int = 1
+    ) -> Workspace:
         loc = Localizer.from_bundle(bundle, traversals=list(traversals), config=LocalizerConfig())
-        return cls(bundle, loc, bundle.records_dir / records_key(bundle, loc), workers)
+        return cls(bundle, loc, bundle.records_dir / records_key(bundle, loc), workers, stride)
 
     @property
     def conditions(self) -> dict[str, str]:
@@ -158,7 +161,7 @@ class Workspace:
         self, traversals: Sequence[str], progress: Progress | None = None
     ) -> ErrorRecords:
         return collect_pair_records(
-            self.localizer, traversals, self.cache_dir, progress, self.workers
+            self.localizer, traversals, self.cache_dir, progress, self.workers, self.stride
         )
 
     def heldout_records(
@@ -167,11 +170,15 @@ class Workspace:
         database: Sequence[str],
         classifier: ConditionClassifier | None,
         corrupt: Any = None,
+        stride: int = 1,
     ) -> ErrorRecords:
-        run = query_run(self.localizer, self.cache_dir, query, database, corrupt, self.workers)
+        run = query_run(
+            self.localizer, self.cache_dir, query, database, corrupt, self.workers, stride
+        )
         est = None
         if classifier is not None:
-            est = classifier.predict(condition_statistics(self.bundle, query, self.cache_dir))
+            stats = condition_statistics(self.bundle, query, self.cache_dir)
+            est = classifier.predict(stats[::stride])
         return run.to_records(self.conditions, est)
 
 
@@ -197,6 +204,7 @@ def evaluate_heldout(
     database: Sequence[str],
     config: ErrorModelConfig,
     progress: Progress | None = None,
+    query_stride: int = 1,
 ) -> dict[str, Any]:
     """Fit on ``database`` alone, score each query traversal localized against it."""
     fit_records = ws.pair_records(database, progress)
@@ -204,7 +212,7 @@ def evaluate_heldout(
     clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
     out: dict[str, Any] = {}
     for q in queries:
-        recs = ws.heldout_records(q, database, clf)
+        recs = ws.heldout_records(q, database, clf, stride=query_stride)
         out[q] = {
             "n": int(recs.ok.sum()),
             "no_fix_rate": float(recs.no_fix_rate),
@@ -223,6 +231,7 @@ def evaluate_calibration(
     out_dir: Path | None = None,
     progress: Progress | None = None,
     paper_literal: bool = True,
+    pair_stride: int = 1,
 ) -> dict[str, Any]:
     """``credloc evaluate calibration``: held-out queries, models refitted without them."""
     bundle = open_bundle(bundle_root, require=("features", "index"))
@@ -235,7 +244,7 @@ def evaluate_calibration(
             "need at least two database traversals besides the queries to fit error models"
         )
     config = config or ErrorModelConfig()
-    ws = Workspace.open(bundle, list(database) + list(queries))
+    ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
     report = evaluate_heldout(ws, queries, database, config, progress)
     if paper_literal:
         from dataclasses import replace
@@ -290,8 +299,13 @@ def build_error_models(
     progress: Progress | None = None,
     self_check: bool = True,
     make_current: bool = True,
+    pair_stride: int = 1,
 ) -> dict[str, Any]:
-    """Cross-validate, fit, self-check and commit a new error-model version."""
+    """Cross-validate, fit, self-check and commit a new error-model version.
+
+    ``pair_stride`` > 1 records every stride-th frame of each query traversal (for
+    long traversals; the self-check then uses the same stride).
+    """
     t0 = time.perf_counter()
     bundle = open_bundle(bundle_root, require=("features", "index"))
     database = bundle.traversal_names("database")
@@ -301,7 +315,7 @@ def build_error_models(
     store = ErrorModelStore(bundle.error_models_dir)
     with store.writer_lock():
         store.clean_staging()
-        ws = Workspace.open(bundle, database)
+        ws = Workspace.open(bundle, database, stride=pair_stride)
         records = ws.pair_records(database, progress)
         models = fit_error_models(records, config, fitted_at=_now())
         clf = fit_condition_classifier(bundle, database, ws.cache_dir)
@@ -330,7 +344,7 @@ def _self_check(ws: Workspace, database: Sequence[str], config: ErrorModelConfig
     out: dict[str, Any] = {}
     for held in database:
         rest = [t for t in database if t != held]
-        out.update(evaluate_heldout(ws, [held], rest, config))
+        out.update(evaluate_heldout(ws, [held], rest, config, query_stride=ws.stride))
     return out
 
 
@@ -378,6 +392,7 @@ def _meta(
         "records_key": ws.cache_dir.name,
         "n_records": len(records),
         "n_fixed_records": int(records.ok.sum()),
+        "pair_stride": ws.stride,
         "config": config.to_dict(),
         "build_seconds": round(seconds, 1),
         "calibration": {"method": "leave one database traversal out", "per_traversal": summary},

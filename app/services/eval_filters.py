@@ -197,13 +197,17 @@ def evaluate_filters(
     out_dir: Path | None = None,
     config: ErrorModelConfig | None = None,
     seed: int = 0,
+    pair_stride: int = 1,
 ) -> dict[str, Any]:
     """``credloc evaluate filters``: the four methods on each held-out query traversal."""
     bundle = open_bundle(bundle_root, require=("features", "index"))
+    unknown = [q for q in queries if q not in bundle.traversal_names()]
+    if unknown:
+        raise KeyError(f"unknown query traversals {unknown}; bundle has {bundle.traversal_names()}")
     database = [t for t in bundle.traversal_names("database") if t not in queries]
     if len(database) < 2:
         raise ValueError("need at least two database traversals besides the queries")
-    ws = Workspace.open(bundle, list(database) + list(queries))
+    ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
     models = fit_error_models(ws.pair_records(database), config or ErrorModelConfig())
     clf = fit_condition_classifier(bundle, database, ws.cache_dir)
     report: dict[str, Any] = {}

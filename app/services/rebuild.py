@@ -64,7 +64,9 @@ class JobBusy(Exception):
 class RebuildManager:
     """One rebuild at a time per replica; jobs are remembered for the process lifetime."""
 
-    def __init__(self, command: Callable[[], Sequence[str]], on_success: Callable[[dict[str, Any]], None]):
+    def __init__(
+        self, command: Callable[[], Sequence[str]], on_success: Callable[[dict[str, Any]], None]
+    ):
         self._command = command
         self._on_success = on_success
         self._jobs: dict[str, Job] = {}
@@ -78,7 +80,9 @@ class RebuildManager:
                 raise JobBusy(active[0])
             job = Job(id=uuid.uuid4().hex[:12], kind="error-models")
             self._jobs[job.id] = job
-        threading.Thread(target=self._run, args=(job,), name=f"rebuild-{job.id}", daemon=True).start()
+        threading.Thread(
+            target=self._run, args=(job,), name=f"rebuild-{job.id}", daemon=True
+        ).start()
         return job
 
     def get(self, job_id: str) -> Job | None:
@@ -103,7 +107,11 @@ class RebuildManager:
         job.state, job.started_at = "running", time.time()
         try:
             proc = subprocess.Popen(
-                list(self._command()), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1
+                list(self._command()),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                bufsize=1,
             )
         except OSError as exc:
             self._finish(job, error=f"could not start the rebuild: {exc}")

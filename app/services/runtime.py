@@ -49,7 +49,11 @@ class MapRuntime:
         models = load_current(bundle, version)
         if models is None:
             log.warning("map %s has no error models yet: /v1/localize answers 503", bundle.root)
-        rt = cls(bundle, LocateService(localizer, models, limits or ImageLimits()), pinned_version=version)
+        rt = cls(
+            bundle,
+            LocateService(localizer, models, limits or ImageLimits()),
+            pinned_version=version,
+        )
         rt._marker = rt.store.current_marker_mtime()
         log.info("map %s: %d traversals, error models %s", bundle.manifest.name,
                  len(localizer.traversals), models.version if models else None)  # fmt: skip

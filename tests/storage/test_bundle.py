@@ -41,7 +41,9 @@ def _png(seed: int) -> bytes:
 
 
 def _make(root: Path) -> MapBundle:
-    b = MapBundle.create(root, "t", source={"kind": "test"}, geodetic_origin={"lat": 1.0, "lon": 2.0, "alt": 0.0})
+    b = MapBundle.create(
+        root, "t", source={"kind": "test"}, geodetic_origin={"lat": 1.0, "lon": 2.0, "alt": 0.0}
+    )
     for k, (name, role) in enumerate([("a", "database"), ("b", "database"), ("q", "query")]):
         t = _table(name, condition=["sunny", "night", "snow"][k])
         b.add_traversal(t, ((f, _png(i)) for i, f in enumerate(t.file)), role=role)

@@ -1,0 +1,400 @@
+"""The Localizer: one query image -> the best verified map image, or an explicit no-fix.
+
+Pipeline (paper § Location Prediction from Image Retrieval, per-traversal variant):
+
+    decode -> extract (local features) -> retrieve (VLAD + FAISS: top-n of each
+    traversal) -> match (MNN of the query against all candidates, one bmm)
+    -> verify (MAGSAC++ on the best few by putative count; n_kpm = inliers)
+
+The winner is the verified candidate with the most inliers; below ``min_inliers`` the
+answer is ``no_fix``. Map features of every loaded traversal are held in memory from
+construction on (fp16, padded to the preset's keypoint count), so a query reads no
+file. No HTTP here: the API and CLI call these methods.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from app.domain.features.base import LocalFeatureSet
+from app.domain.features.presets import DEFAULT_PRESET, FeaturePreset, get_preset, make_extractor
+from app.domain.features.xfeat import configure_torch_threads
+from app.domain.imageio import ImageLimits, decode_image, normalize_image
+from app.domain.matching.base import PairMatches
+from app.domain.matching.mutual_nn import MutualNNMatcher
+from app.domain.matching.verify import MagsacVerifier
+from app.domain.retrieval.candidates import (
+    RETRIEVAL_MODES,
+    PerTraversalRetriever,
+    PooledRetriever,
+)
+from app.domain.types import LocalizationResult, RetrievalHit, VerifiedCandidate
+from app.storage.bundle import BundleIncomplete, MapBundle
+from app.storage.features import load_padded, read_features
+from app.storage.globals import load_global_descriptors, load_index, load_vocabulary
+
+# Chance inliers. MAGSAC++ always finds some "inliers" among wrong matches. Measured on
+# Gardens Point with the defaults (xfeat-1024, 1024 query keypoints, MNN > 0.82, MAGSAC
+# 1 px): of all 72,000 ordered pairs of images from different traversals at least 20
+# places apart, the 9,862 with >= min_putative (16) putative matches verified to median
+# 11, p95 17, p99 21, p99.5 22, max 31 inliers (0.32 % reach 24). The floor sits above
+# that upper tail. True same-place pairs reach it 74 % of the time; the rest are weak
+# night/day pairs, reported as no_fix rather than as confident fixes.
+DEFAULT_MIN_INLIERS = 24
+
+
+@dataclass(frozen=True, slots=True)
+class LocalizerConfig:
+    """Serving settings (the API's ``LocalizerSettings`` maps onto these names).
+
+    Attributes
+    ----------
+    mode
+        "per-traversal" (top_n of each traversal) or "pooled" (top_n * L overall).
+    top_n
+        Candidates per traversal.
+    query_keypoints
+        Keypoints extracted from the query (None: the preset's).
+    min_inliers
+        n_kpm below which the answer is no_fix (None: :data:`DEFAULT_MIN_INLIERS`).
+    match_threshold
+        MNN cosine floor (None: the preset's).
+    n_verify
+        Candidates (most putative matches first) that go through MAGSAC++.
+    min_putative
+        Candidates with fewer putative matches are not verified (cannot reach
+        ``min_inliers`` anyway once below it).
+    """
+
+    mode: str = "per-traversal"
+    top_n: int = 3
+    query_keypoints: int | None = None
+    min_inliers: int | None = None
+    match_threshold: float | None = None
+    match_dtype: str = "auto"
+    n_verify: int = 5
+    min_putative: int = 16
+    ransac_threshold_px: float = 1.0  # tighter than 2 px: sharper peak at the true place
+    ransac_confidence: float = 0.999
+    ransac_max_iters: int = 2000
+    verify_workers: int = 2
+    torch_threads: int | None = None
+    device: str = "cpu"
+    limits: ImageLimits = field(default_factory=ImageLimits)
+
+    def __post_init__(self) -> None:
+        if self.mode not in RETRIEVAL_MODES:
+            raise ValueError(f"mode must be one of {RETRIEVAL_MODES}, got {self.mode!r}")
+        if self.top_n < 1 or self.n_verify < 1:
+            raise ValueError("top_n and n_verify must be >= 1")
+
+    @property
+    def inlier_floor(self) -> int:
+        return DEFAULT_MIN_INLIERS if self.min_inliers is None else int(self.min_inliers)
+
+
+@dataclass(frozen=True)
+class _TraversalFeatures:
+    """One traversal's map features in memory: (N, K, D) fp16 padded, (N, K, 2), (N,)."""
+
+    descriptors: torch.Tensor
+    keypoints: npt.NDArray[np.float32]
+    counts: npt.NDArray[np.int64]
+    image_sizes: npt.NDArray[np.int64]
+
+
+class Localizer:
+    """Localise queries against the traversals of a built map bundle.
+
+    Build with :meth:`from_bundle`; thread-safe for concurrent queries.
+    """
+
+    def __init__(
+        self,
+        bundle: MapBundle,
+        preset: FeaturePreset,
+        traversals: Sequence[str],
+        config: LocalizerConfig,
+    ) -> None:
+        self.bundle = bundle
+        self.preset = preset
+        self.config = config
+        self.traversals = list(traversals)
+        configure_torch_threads(config.torch_threads)
+        self.vocabulary = load_vocabulary(bundle.vocabulary_dir)
+        if self.vocabulary.meta.get("stage") == "centroids":
+            raise BundleIncomplete(f"{bundle.root}: vocabulary has no PCA yet; finish build-map")
+        self.dense = preset.global_source == "dense"
+        self._globals: dict[str, np.ndarray] = {}
+        self.tables = {t: bundle.table(t) for t in self.traversals}
+        ids = {t: [str(i) for i in self.tables[t].image_id] for t in self.traversals}
+        self.features = {t: self._load_features(t, ids[t]) for t in self.traversals}
+        self.retriever = self._make_retriever(ids)
+        self.extractor = make_extractor(preset, device=config.device)
+        self.query_keypoints = config.query_keypoints or preset.query_max_keypoints
+        self.matcher = MutualNNMatcher(
+            preset.match_threshold if config.match_threshold is None else config.match_threshold,
+            config.match_dtype,
+        )
+        self.verifier = MagsacVerifier(config.ransac_threshold_px, config.ransac_confidence,
+                                       config.ransac_max_iters)  # fmt: skip
+        self._pool = ThreadPoolExecutor(max(1, config.verify_workers), "credloc-verify")
+
+    @classmethod
+    def from_bundle(
+        cls,
+        bundle: MapBundle,
+        traversals: Sequence[str] | None = None,
+        config: LocalizerConfig | None = None,
+    ) -> Localizer:
+        """Load a built bundle; ``traversals`` None means every role=="database" one.
+
+        The feature preset is the one recorded in the bundle's manifest.
+        """
+        names = list(traversals) if traversals is not None else bundle.traversal_names("database")
+        unknown = [t for t in names if t not in bundle.traversal_names()]
+        if unknown or not names:
+            raise KeyError(f"traversals {unknown or names} not in {bundle.traversal_names()}")
+        preset = get_preset(bundle.manifest.feature_preset or DEFAULT_PRESET)
+        return cls(bundle, preset, names, config or LocalizerConfig())
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False)
+
+    # -- construction helpers ---------------------------------------------------------
+    def _load_features(self, traversal: str, ids: list[str]) -> _TraversalFeatures:
+        path = self.bundle.features_path(traversal)
+        padded = load_padded(path, ids, self.preset.max_keypoints, preset=self.preset.name)
+        desc = torch.from_numpy(padded.descriptors.astype(np.float16, copy=False))
+        return _TraversalFeatures(desc, padded.keypoints, padded.counts, padded.image_sizes)
+
+    def _make_retriever(self, ids: dict[str, list[str]]) -> PerTraversalRetriever | PooledRetriever:
+        if self.config.mode == "pooled":
+            vecs = {t: load_global_descriptors(self.bundle.global_path(t)) for t in self.traversals}
+            return PooledRetriever(vecs, ids)
+        indexes = {t: load_index(self.bundle.index_path(t)) for t in self.traversals}
+        return PerTraversalRetriever(indexes, ids)
+
+    # -- public entry points ----------------------------------------------------------
+    def localize_bytes(
+        self, data: bytes, traversals: Sequence[str] | None = None
+    ) -> LocalizationResult:
+        """Decode (with the configured limits) and localise encoded image bytes.
+
+        Raises ImageDecodeError / ImageTooLarge / DecompressionBomb on bad input.
+        """
+        t0 = time.perf_counter()
+        raw = decode_image(
+            data, self.config.limits, grayscale=True, reduce_to=self.preset.long_side
+        )
+        image = normalize_image(raw, self.preset.long_side)
+        return self._from_image(image, traversals, {"decode": _ms(t0)}, t0)
+
+    def localize_image(
+        self, image: np.ndarray, traversals: Sequence[str] | None = None
+    ) -> LocalizationResult:
+        """Localise a decoded image array (any size, grey or colour, 8/16-bit)."""
+        t0 = time.perf_counter()
+        normalized = normalize_image(image, self.preset.long_side)
+        return self._from_image(normalized, traversals, {"decode": _ms(t0)}, t0)
+
+    def localize_features(
+        self,
+        keypoints: np.ndarray,
+        descriptors: np.ndarray,
+        image_size: Sequence[int] | np.ndarray,
+        traversals: Sequence[str] | None = None,
+        max_keypoints: int | None = None,
+        global_descriptor: np.ndarray | None = None,
+    ) -> LocalizationResult:
+        """Localise already-extracted features (e.g. a stored map image).
+
+        Rows must be sorted best first (as extractors and features.h5 store them);
+        they are cut to ``max_keypoints`` (default: the query keypoint count), which
+        for XFeat gives exactly the features a live query of the same image gets.
+        ``global_descriptor`` (dim,) is required when the map uses dense VLAD (the
+        dense grid is not stored; a map image's is its row of global.npy, which
+        :meth:`localize_stored` passes); keypoint-VLAD maps encode ``descriptors``.
+        """
+        t0 = time.perf_counter()
+        k = max_keypoints or self.query_keypoints
+        if global_descriptor is None and self.dense:
+            raise ValueError("this map retrieves with dense VLAD: pass global_descriptor")
+        feats = LocalFeatureSet(keypoints[:k], descriptors[:k], np.zeros(min(k, len(keypoints))),
+                                np.asarray(image_size))  # fmt: skip
+        g = self.vocabulary.encode(descriptors) if global_descriptor is None else global_descriptor
+        return self._localize(feats, g, traversals, {"decode": 0.0, "extract": 0.0}, t0)
+
+    def localize_stored(
+        self, traversal: str, image_id: str, traversals: Sequence[str]
+    ) -> LocalizationResult:
+        """Localise a map image from its stored features and global descriptor.
+
+        Nothing is extracted again: this is the cross-validation path.
+        """
+        f = self.stored_features(traversal, image_id)
+        g = self.stored_global(traversal, image_id)
+        return self.localize_features(f.keypoints, f.descriptors, f.image_size, traversals,
+                                      global_descriptor=g)  # fmt: skip
+
+    def stored_global(self, traversal: str, image_id: str) -> np.ndarray:
+        """A map image's global descriptor (dim,) from its traversal's global.npy."""
+        if traversal not in self._globals:
+            self._globals[traversal] = load_global_descriptors(
+                self.bundle.global_path(traversal), mmap=True
+            )
+        row = self.bundle.table(traversal).index_of(image_id)
+        return np.asarray(self._globals[traversal][row], np.float32)
+
+    def stored_features(self, traversal: str, image_id: str) -> LocalFeatureSet:
+        """A map image's features: from memory when its traversal is loaded, else features.h5."""
+        if traversal in self.features:
+            row = self.tables[traversal].index_of(image_id)
+            tf = self.features[traversal]
+            n = int(tf.counts[row])
+            return LocalFeatureSet(tf.keypoints[row, :n], tf.descriptors[row, :n].numpy(),
+                                   np.zeros(n, np.float32), tf.image_sizes[row])  # fmt: skip
+        return read_features(self.bundle.features_path(traversal), image_id)
+
+    # -- the pipeline -----------------------------------------------------------------
+    def _from_image(
+        self,
+        image: np.ndarray,
+        traversals: Sequence[str] | None,
+        timings: dict[str, float],
+        t0: float,
+    ) -> LocalizationResult:
+        t = time.perf_counter()
+        feats = self.extractor.extract(image, self.query_keypoints, dense=self.dense)
+        timings["extract"] = _ms(t)
+        t = time.perf_counter()
+        g = self.vocabulary.encode(feats.dense if self.dense else feats.descriptors)
+        timings["global"] = _ms(t)
+        return self._localize(feats, g, traversals, timings, t0)
+
+    def _localize(
+        self,
+        feats: LocalFeatureSet,
+        global_descriptor: np.ndarray,
+        traversals: Sequence[str] | None,
+        timings: dict[str, float],
+        t0: float,
+    ) -> LocalizationResult:
+        names = self._check_traversals(traversals)
+        encode_ms = timings.pop("global", 0.0)  # VLAD encoding counts as retrieval
+        if len(feats) == 0:
+            return self._no_fix((), timings, t0, "no keypoints in the query image")
+        t = time.perf_counter()
+        hits = self.retriever.retrieve(global_descriptor, self.config.top_n, names)
+        timings["retrieve"] = _ms(t) + encode_ms
+        t = time.perf_counter()
+        matches = self._match(feats, hits)
+        timings["match"] = _ms(t)
+        t = time.perf_counter()
+        verified = self._verify(feats, hits, matches)
+        timings["verify"] = _ms(t)
+        if not verified or verified[0].n_kpm < self.config.inlier_floor:
+            best = verified[0].n_kpm if verified else 0
+            why = f"best candidate has n_kpm={best} < min_inliers={self.config.inlier_floor}"
+            return self._no_fix(tuple(verified), timings, t0, why)
+        timings["total"] = _ms(t0)
+        return LocalizationResult("ok", verified[0], tuple(verified), timings)
+
+    def _check_traversals(self, traversals: Sequence[str] | None) -> list[str]:
+        if traversals is None:
+            return self.traversals
+        missing = [t for t in traversals if t not in self.traversals]
+        if missing:
+            raise KeyError(f"traversals {missing} are not loaded; loaded: {self.traversals}")
+        return list(traversals)
+
+    def _match(self, feats: LocalFeatureSet, hits: list[RetrievalHit]) -> list[PairMatches]:
+        if not hits:
+            return []
+        cand = torch.cat([self.features[h.traversal].descriptors[h.index][None] for h in hits])
+        counts = torch.tensor([int(self.features[h.traversal].counts[h.index]) for h in hits])
+        query = torch.from_numpy(np.ascontiguousarray(feats.descriptors, np.float32))
+        return self.matcher.match_batch(query, cand, counts)
+
+    def _verify(
+        self, feats: LocalFeatureSet, hits: list[RetrievalHit], matches: list[PairMatches]
+    ) -> list[VerifiedCandidate]:
+        order = sorted(range(len(hits)), key=lambda i: (-len(matches[i]), -hits[i].score))
+        chosen = [
+            i for i in order[: self.config.n_verify] if len(matches[i]) >= self.config.min_putative
+        ]
+
+        def run(i: int) -> int:
+            h, m = hits[i], matches[i]
+            map_kp = self.features[h.traversal].keypoints[h.index]
+            return self.verifier.verify(feats.keypoints[m.query_idx], map_kp[m.map_idx]).n_inliers
+
+        inliers = list(self._pool.map(run, chosen)) if len(chosen) > 1 else [run(i) for i in chosen]
+        out = [
+            self._candidate(hits[i], len(matches[i]), n)
+            for i, n in zip(chosen, inliers, strict=True)
+        ]
+        return sorted(out, key=lambda c: (-c.n_kpm, -c.n_putative, -c.retrieval_score))
+
+    def _candidate(self, hit: RetrievalHit, n_putative: int, n_kpm: int) -> VerifiedCandidate:
+        pose = self.tables[hit.traversal].pose(hit.index)
+        return VerifiedCandidate(hit.traversal, hit.index, hit.image_id, pose, n_putative,
+                                 n_kpm, hit.score)  # fmt: skip
+
+    def _no_fix(
+        self,
+        candidates: tuple[VerifiedCandidate, ...],
+        timings: dict[str, float],
+        t0: float,
+        reason: str,
+    ) -> LocalizationResult:
+        timings = {"retrieve": 0.0, "match": 0.0, "verify": 0.0, **timings, "total": _ms(t0)}
+        return LocalizationResult("no_fix", None, candidates, timings, reason)
+
+    def with_config(self, **changes: Any) -> LocalizerConfig:
+        """A copy of this localizer's config with ``changes`` (for evaluation sweeps)."""
+        return replace(self.config, **changes)
+
+
+def _ms(t0: float) -> float:
+    return round((time.perf_counter() - t0) * 1000.0, 3)
+
+
+def _candidate_dict(c: VerifiedCandidate) -> dict[str, Any]:
+    return {
+        "traversal": c.traversal,
+        "image_id": c.image_id,
+        "index": c.index,
+        "position": {"x": c.pose.x, "y": c.pose.y},
+        "heading": c.pose.heading,
+        "n_kpm": c.n_kpm,
+        "n_putative": c.n_putative,
+        "retrieval_score": round(c.retrieval_score, 6),
+    }
+
+
+def result_to_dict(result: LocalizationResult) -> dict[str, Any]:
+    """JSON-ready dict: status, reason, the winner's fields flattened, candidates, timings.
+
+    For ``no_fix`` the winner fields (position, heading, traversal, image_id, n_kpm)
+    are None; ``candidates`` still lists what was verified.
+    """
+    w = result.winner
+    top = _candidate_dict(w) if w is not None else dict.fromkeys(
+        ("traversal", "image_id", "index", "position", "heading", "n_kpm", "n_putative",
+         "retrieval_score"))  # fmt: skip
+    return {
+        "status": result.status,
+        "reason": result.reason,
+        **top,
+        "candidates": [_candidate_dict(c) for c in result.candidates],
+        "timings_ms": dict(result.timings_ms),
+    }

@@ -1,0 +1,97 @@
+"""The error-model pipeline end to end on the simulator's tiny map (no shared data needed).
+
+Cross-validation records (with and without a frame stride), a committed version, and
+the two evaluation commands through the real CLI with the JSON shapes the issues fix.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.services.crossval import pair_run
+from app.services.errormodels import Workspace, build_error_models, load_current
+from app.storage.bundle import open_bundle
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def tiny(sim_tiny_map: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "tiny"
+    shutil.copytree(sim_tiny_map, out)
+    return out
+
+
+def credloc(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def test_a_strided_pair_run_keeps_every_nth_frame_aligned_with_its_table(tiny: Path) -> None:
+    bundle = open_bundle(tiny, require=("features", "index"))
+    db = bundle.traversal_names("database")
+    ws = Workspace.open(bundle, db, stride=2)
+    full = pair_run(ws.localizer, ws.cache_dir, db[0], db[1], workers=1)
+    half = pair_run(ws.localizer, ws.cache_dir, db[0], db[1], workers=1, stride=2)
+    table = bundle.table(db[0])
+    assert len(full.status) == len(table)
+    assert len(half.status) == len(range(0, len(table), 2))
+    np.testing.assert_array_equal(half.timestamp, table.timestamp[::2])
+    np.testing.assert_array_equal(half.true_xy, full.true_xy[::2])
+    assert (ws.cache_dir / f"pair__{db[0]}__{db[1]}__s2.npz").is_file()
+    with pytest.raises(ValueError, match="stride"):
+        pair_run(ws.localizer, ws.cache_dir, db[0], db[1], stride=0)
+
+
+def test_a_strided_build_commits_a_version_that_says_so(tiny: Path) -> None:
+    before = load_current(open_bundle(tiny))
+    result = build_error_models(tiny, pair_stride=2, self_check=False)
+    assert result["pair_stride"] == 2
+    now = load_current(open_bundle(tiny))
+    assert now is not None and before is not None and now.version != before.version
+    assert now.meta["pair_stride"] == 2 and now.meta["n_records"] > 0
+
+
+def test_evaluate_calibration_cli_prints_the_documented_shape(tiny: Path) -> None:
+    query = open_bundle(tiny).traversal_names("query")
+    proc = credloc("evaluate", "calibration", str(tiny), "--queries", ",".join(query), "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert set(report) == set(query)
+    for r in report.values():
+        assert r["n"] >= 0
+        for kind in ("gaussian", "gmm"):
+            assert 0.0 <= r[kind]["ece"] <= 1.0
+            assert set(r[kind]["coverage"]) == {"0.68", "0.95", "0.997"}
+            assert all(0.0 <= v <= 1.0 for v in r[kind]["coverage"].values())
+
+
+def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path) -> None:
+    query = open_bundle(tiny).traversal_names("query")
+    out = tmp_path / "filters"
+    proc = credloc("evaluate", "filters", str(tiny), "--queries", query[0], "--json",
+                   "--out", str(out))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    methods = report[query[0]]
+    assert set(methods) >= {"baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf"}
+    for name in ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf"):
+        m = methods[name]
+        assert m["d_err_m"] >= 0.0
+        assert set(m["credibility"]) == {"0.68", "0.95", "0.997"}
+        assert all(0.0 <= v <= 1.0 for v in m["credibility"].values())
+    assert any(p.suffix == ".png" for p in out.rglob("*"))
+
+
+def test_evaluate_refuses_an_unknown_query_traversal(tiny: Path) -> None:
+    proc = credloc("evaluate", "calibration", str(tiny), "--queries", "nope", "--json")
+    assert proc.returncode != 0
+    assert "nope" in proc.stderr and "Traceback" not in proc.stderr
