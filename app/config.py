@@ -47,7 +47,6 @@ class FilterSettings(BaseModel):
 class SessionSettings(BaseModel):
     ttl_seconds: float = Field(3600.0, gt=0)
     ws_queue: int = Field(8, ge=1, le=1024, description="frames buffered per WebSocket")
-    lock_timeout_s: float = Field(10.0, gt=0)
 
 
 class Settings(BaseSettings):

@@ -7,7 +7,7 @@ import shutil
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +114,38 @@ def gardens_point_features(
     shutil.copytree(gardens_point_bundle, out)
     build_map(out, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def gardens_point_held_out(
+    gardens_point_features: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Callable[[str], Path]:
+    """``get(q)``: a copy of the built map with only ``q`` in the query role, cached.
+
+    The copy relearns the VLAD vocabulary and PCA without q (features are reused), so
+    q is held out of everything the map learned. Read-only for tests.
+    """
+    from dataclasses import replace
+
+    from app.services.mapbuild import build_map
+    from app.storage.bundle import open_bundle
+
+    made: dict[str, Path] = {}
+
+    def get(query: str) -> Path:
+        if query not in made:
+            out = tmp_path_factory.mktemp(f"gp_heldout_{query}") / "gp"
+            shutil.copytree(gardens_point_features, out)
+            bundle = open_bundle(out)
+            roles = tuple(replace(t, role="query" if t.name == query else "database")
+                          for t in bundle.manifest.traversals)  # fmt: skip
+            bundle.update_manifest(traversals=roles)
+            summary = build_map(out, progress=False)
+            assert sum(summary["extracted"].values()) == 0 and summary["index"] == "built"
+            made[query] = out
+        return made[query]
+
+    return get
 
 
 @pytest.fixture(scope="session")

@@ -143,6 +143,21 @@ class ErrorModelStore:
         finally:
             os.close(fd)
 
+    def is_locked(self) -> bool:
+        """Whether some process (this replica or another) holds the writer lock now."""
+        if not (self.root / LOCK).is_file():
+            return False
+        fd = os.open(self.root / LOCK, os.O_RDWR)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return False
+        finally:
+            os.close(fd)
+
     def clean_staging(self) -> list[str]:
         """Remove staging folders left by killed writers (call under writer_lock)."""
         if not self.root.is_dir():

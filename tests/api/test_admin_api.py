@@ -62,6 +62,19 @@ def test_unknown_job_and_version(client: TestClient) -> None:
 
 
 @pytest.mark.slow
+def test_rebuild_refused_while_another_replica_holds_the_lock(
+    client: TestClient, map_copy: Path
+) -> None:
+    from app.storage.error_models import ErrorModelStore
+
+    store = ErrorModelStore(map_copy / "error_models")
+    with store.writer_lock():  # what a rebuild child of another replica holds
+        r = client.post("/v1/admin/error-models/rebuild", headers=AUTH)
+    assert r.status_code == 409 and r.json()["error"]["code"] == "rebuild_in_progress"
+    assert "replica" in r.json()["error"]["message"]
+    assert not store.is_locked()
+
+
 def test_rebuild_swaps_models_while_serving(client: TestClient, map_copy: Path) -> None:
     before = client.get("/v1/admin/error-models", headers=AUTH).json()
     old = before["served"]

@@ -9,8 +9,7 @@ every held-out image is localised from its stored features against the other two
 from __future__ import annotations
 
 import json
-import shutil
-from dataclasses import replace
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,6 @@ import torch
 from app.domain.types import LocalizationResult, Pose2, VerifiedCandidate
 from app.services.eval_retrieval import evaluate_retrieval, place_errors, summarize
 from app.services.localization import DEFAULT_MIN_INLIERS, Localizer
-from app.services.mapbuild import build_map
 from app.storage.bundle import open_bundle
 
 # Floors from the issue (top-1 after verification within +-2 places, per-traversal).
@@ -84,23 +82,13 @@ def gp_built(gardens_point_features: Path) -> Path:
     return gardens_point_features
 
 
-def held_out(built: Path, query: str, out: Path) -> Path:
-    """A copy of the built map with ``query`` as the only query-role traversal."""
-    shutil.copytree(built, out)
-    bundle = open_bundle(out)
-    roles = tuple(replace(t, role="query" if t.name == query else "database")
-                  for t in bundle.manifest.traversals)  # fmt: skip
-    bundle.update_manifest(traversals=roles)
-    summary = build_map(out, progress=False)
-    assert sum(summary["extracted"].values()) == 0 and summary["index"] == "built"
-    return out
-
-
 @pytest.mark.realdata
 @pytest.mark.slow
 @pytest.mark.parametrize("query", list(FLOORS))
-def test_gardens_point_recall_floors(gp_built: Path, tmp_path: Path, query: str) -> None:
-    root = held_out(gp_built, query, tmp_path / "held_out")
+def test_gardens_point_recall_floors(
+    gardens_point_held_out: Callable[[str], Path], query: str
+) -> None:
+    root = gardens_point_held_out(query)
     vocab_meta = json.loads((root / "vocabulary" / "vocabulary.json").read_text())
     assert query not in vocab_meta["trained_on"]
     per = evaluate_retrieval(root, [query], mode="per-traversal", n=3)[query]

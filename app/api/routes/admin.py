@@ -19,6 +19,9 @@ router = APIRouter(prefix="/v1/admin", tags=["admin"])
 @router.post("/error-models/rebuild", status_code=status.HTTP_202_ACCEPTED)
 async def rebuild(request: Request, _: AdminDep, runtime: RuntimeDep) -> Any:
     """Start an error-model rebuild (cross-validation + fit) outside the request path."""
+    if runtime.store.is_locked():  # a rebuild started on another replica of this map
+        raise ApiError(409, "rebuild_in_progress",
+                       "another process (replica) is rebuilding this map's error models")  # fmt: skip
     try:
         job = request.app.state.rebuilds.start()
     except JobBusy as busy:

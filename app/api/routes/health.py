@@ -23,6 +23,8 @@ async def healthz() -> dict[str, str]:
 async def readyz(request: Request) -> Any:
     """Readiness: the map and its error models are loaded."""
     runtime = getattr(request.app.state, "runtime", None)
+    if runtime is not None:
+        runtime.maybe_follow_current()  # report the version this replica would serve now
     models = runtime.models if runtime is not None else None
     ready = runtime is not None and models is not None
     body = {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Any
 
 import numpy as np
@@ -76,14 +77,18 @@ async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
 
 
 @router.post("/{session_id}/fixes")
-async def post_fix(session_id: str, fix: FixIn, sessions: SessionsDep) -> dict[str, Any]:
+async def post_fix(
+    session_id: str, fix: FixIn, sessions: SessionsDep, request: Request
+) -> dict[str, Any]:
     """Fuse a fix computed elsewhere (position + covariance and/or mixture)."""
     m = measurement_of(fix)
     odo = odometry_of(fix.odometry, fix.timestamp)
     fix_info = {"kind": "client", "position": {"x": fix.position.x, "y": fix.position.y}}
+    t0 = time.perf_counter()
     record, out = await run_in_threadpool(
         sessions.apply_fix, session_id, m, fix.heading, odo, fix_info
     )
+    request.app.state.metrics.observe_stages({"filter": (time.perf_counter() - t0) * 1000.0})
     return {"session_id": record.id, "revision": record.revision, **out}
 
 
@@ -119,10 +124,13 @@ def process_frame(
     fix = located_to_dict(located)
     m = frame_measurement(located, record.filter, record.options.get("model"), timestamp)
     heading = located.result.winner.pose.heading if located.result.winner else None
+    t0 = time.perf_counter()
     if m is None:
         new, out = sessions.apply_no_fix(session_id, timestamp, odo, fix)
     else:
         new, out = sessions.apply_fix(session_id, m, heading, odo, fix)
+    # the filter stage (load, update, store) joins the frame's localization timings
+    located.timings_ms["filter"] = round((time.perf_counter() - t0) * 1000.0, 3)
     return {"session_id": new.id, "revision": new.revision, "located": located, **out}
 
 

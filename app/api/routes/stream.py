@@ -78,6 +78,7 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
         while (item := await queue.get()) is not None:
             seq, t, odo, data = item
             try:
+                runtime.maybe_follow_current()
                 out = await run_in_threadpool(
                     process_frame, sessions, runtime, session_id, data, t, odo
                 )

@@ -1,0 +1,131 @@
+"""Leave-one-traversal-out report on the real Gardens Point images (docs/results/).
+
+For each traversal q in turn: a copy of the built map with q as the only query-role
+traversal (so the VLAD vocabulary and PCA are relearned without it; features are
+reused), then the three evaluations with q held out of the database and of the error
+models' data: retrieval (per-traversal and pooled), calibration (Gaussian and GMM,
+both fitting readings, bootstrap intervals) and the four filters.
+
+    .venv/bin/python bench/report_gardens_point.py [--src ../shared/data/gardens_point]
+        [--work /tmp/credloc-gp-report] [--out docs/results/gardens_point]
+
+Expensive steps are cached under --work (features once, records per held-out copy),
+so a rerun only redoes what changed. Prints markdown tables; writes JSON, PNGs and
+markdown per held-out traversal under --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from app.services.errormodels import evaluate_calibration
+from app.services.eval_filters import evaluate_filters
+from app.services.eval_retrieval import evaluate_retrieval
+from app.services.mapbuild import build_map
+from app.storage.bundle import BundleError, open_bundle
+from app.storage.importers import import_gardens_point
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def built_map(src: Path, work: Path) -> Path:
+    root = work / "all"
+    try:
+        open_bundle(root, require=("features", "index"))
+    except BundleError:
+        if not (root / "manifest.json").is_file():
+            import_gardens_point(src, root)
+        build_map(root, progress=True)
+    return root
+
+
+def held_out(built: Path, query: str, work: Path) -> Path:
+    """A copy of ``built`` with ``query`` as the only query traversal (index relearned)."""
+    out = work / f"heldout_{query}"
+    if not out.is_dir():
+        shutil.copytree(built, out, ignore=shutil.ignore_patterns("records", "error_models"))
+        bundle = open_bundle(out)
+        roles = tuple(replace(t, role="query" if t.name == query else "database")
+                      for t in bundle.manifest.traversals)  # fmt: skip
+        bundle.update_manifest(traversals=roles)
+    build_map(out, progress=False)  # no-op when the index is already relearned
+    return out
+
+
+def pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--src", type=Path, default=REPO.parent / "shared/data/gardens_point")
+    p.add_argument("--work", type=Path, default=Path("/tmp/credloc-gp-report"))
+    p.add_argument("--out", type=Path, default=REPO / "docs/results/gardens_point")
+    args = p.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    built = built_map(args.src, args.work)
+    names = open_bundle(built).traversal_names()
+    summary: dict[str, Any] = {}
+    for q in names:
+        root = held_out(built, q, args.work)
+        out = args.out / q
+        retrieval = {m: evaluate_retrieval(root, [q], mode=m, n=3)[q]
+                     for m in ("per-traversal", "pooled")}  # fmt: skip
+        calib = evaluate_calibration(root, [q], out_dir=out / "calibration")[q]
+        filters = evaluate_filters(root, [q], out_dir=out / "filters")[q]
+        summary[q] = {"retrieval": retrieval, "calibration": calib, "filters": filters}
+        print(f"done {q}", flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    print(tables(summary))
+
+
+def tables(summary: dict[str, Any]) -> str:
+    lines = ["| held out | per-traversal ±0/±1/±2/±5 places | pooled ±2 | median n_kpm right / wrong |",
+             "|---|---|---|---|"]  # fmt: skip
+    for q, s in summary.items():
+        per, pooled = s["retrieval"]["per-traversal"], s["retrieval"]["pooled"]
+        rp = per["recall_places"]
+        lines.append(
+            f"| {q} | {' / '.join(pct(rp[k]) for k in ('0', '1', '2', '5'))} "
+            f"| {pct(pooled['recall_places']['2'])} "
+            f"| {per['n_kpm']['right'].get('median')} / {per['n_kpm']['wrong'].get('median')} |"
+        )
+    lines += ["", "| held out | model | fit on | ECE % [95% CI] | tie-aware ECE % [95% CI] | cov 0.68 / 0.95 / 0.997 |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for q, s in summary.items():
+        c = s["calibration"]
+        for reading, block in (("db", c), ("query (paper)", c.get("paper_literal", {}))):
+            for kind in ("gaussian", "gmm"):
+                if kind not in block:
+                    continue
+                m = block[kind]
+                ci, ci_t = m.get("ece_ci", [None, None]), m.get("ece_tie_aware_ci", [None, None])
+                cov = " / ".join(f"{m['coverage'][k]:.3f}" for k in ("0.68", "0.95", "0.997"))
+                lines.append(
+                    f"| {q} | {kind} | {reading} | {pct(m['ece'])} [{_ci(ci)}] "
+                    f"| {pct(m['ece_tie_aware'])} [{_ci(ci_t)}] | {cov} |"
+                )
+    lines += ["", "| held out | method | d_err m | cred 0.68 / 0.95 / 0.997 |", "|---|---|---|---|"]
+    for q, s in summary.items():
+        for method, m in s["filters"].items():
+            if not isinstance(m, dict) or "d_err_m" not in m:
+                continue
+            cred = " / ".join(f"{m['credibility'][k]:.3f}" for k in ("0.68", "0.95", "0.997"))
+            lines.append(f"| {q} | {method} | {m['d_err_m']:.2f} | {cred} |")
+    return "\n".join(lines)
+
+
+def _ci(ci: Any) -> str:
+    if not ci or ci[0] is None:
+        return "n/a"
+    return f"{pct(ci[0])}, {pct(ci[1])}"
+
+
+if __name__ == "__main__":
+    main()
