@@ -75,6 +75,26 @@ def test_stream_reports_bad_frames_and_overflow(gardens_point_map: Path) -> None
         assert "overflow" in kinds and "posterior" in kinds and len(kinds) == 5
 
 
+def test_stream_answers_every_malformed_frame_once_and_in_order(gardens_point_map: Path) -> None:
+    frames = _frames(gardens_point_map, "day_left", 2)
+    with TestClient(create_app(Settings(map_dir=gardens_point_map))) as c:
+        sid = c.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+        with c.websocket_connect(f"/v1/sessions/{sid}/stream") as ws:
+            ws.send_text(json.dumps({"timestamp": 1.0}))
+            ws.send_bytes(frames[0][1])  # seq 1: a good frame, still being processed
+            ws.send_text("{bad")  # seq 2: bad header; its image is skipped
+            ws.send_bytes(frames[1][1])
+            ws.send_text(json.dumps({"timestamp": 2.0}))  # seq 3: header, no image
+            ws.send_text(json.dumps({"timestamp": 3.0}))  # seq 4
+            ws.send_bytes(frames[1][1])
+            ws.send_bytes(frames[1][1])  # seq 5: image without a header
+            replies = [ws.receive_json() for _ in range(5)]
+        assert [r["seq"] for r in replies] == [1, 2, 3, 4, 5]
+        assert [r["type"] for r in replies] == ["posterior", "error", "error", "posterior", "error"]
+        assert "image" in replies[2]["error"]["message"]
+        assert "header" in replies[4]["error"]["message"]
+
+
 def test_stream_unknown_session(gardens_point_map: Path) -> None:
     with TestClient(create_app(Settings(map_dir=gardens_point_map))) as c:
         with c.websocket_connect("/v1/sessions/nope/stream") as ws:

@@ -1,11 +1,16 @@
 """WebSocket frame stream for a session: JSON header + binary image, one reply per frame.
 
 Protocol: the client sends a text message ``{"timestamp": t, "odometry": {...}?}``
-followed by a binary message with the encoded image. Each frame gets exactly one
-reply, in order: ``{"type": "posterior", "seq", ...}`` or ``{"type": "error", "seq",
-"error": {...}}``. Frames wait in a bounded queue; a frame that arrives when it is
-full is answered at once with ``{"type": "overflow", ...}`` (the client is told, the
-frame is not silently lost) and not processed.
+followed by a binary message with the encoded image. Every text message opens frame
+``seq`` (1, 2, ...) and every frame gets exactly one reply, in seq order:
+``{"type": "posterior", "seq", ...}`` or ``{"type": "error", "seq", "error": {...}}``.
+A bad header is answered with an error and the image after it is skipped; a header
+followed by another header instead of an image is answered with an error; an image
+without a header opens a frame of its own that is answered with an error.
+Frames wait in a bounded queue; a frame that arrives when it is full is answered at
+once with ``{"type": "overflow", "seq", ...}`` and not processed (the client is
+told, the frame is not silently lost): the one reply that can overtake replies to
+earlier, still queued frames.
 """
 
 from __future__ import annotations
@@ -65,9 +70,8 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
         await websocket.send_json(_error_reply(0, exc))
         await websocket.close(code=4404)
         return
-    queue: asyncio.Queue[tuple[int, float, Any, bytes] | None] = asyncio.Queue(
-        app.state.settings.sessions.ws_queue
-    )
+    # items: a frame to process (seq, t, odometry, image) or a ready reply (seq, message)
+    queue: asyncio.Queue[Any] = asyncio.Queue(app.state.settings.sessions.ws_queue)
     send_lock = asyncio.Lock()
 
     async def send(msg: dict[str, Any]) -> None:
@@ -76,6 +80,9 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
 
     async def worker() -> None:
         while (item := await queue.get()) is not None:
+            if len(item) == 2:  # an error decided on arrival, kept in order
+                await send(item[1])
+                continue
             seq, t, odo, data = item
             try:
                 runtime.maybe_follow_current()
@@ -88,31 +95,42 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
             except Exception as exc:  # one bad frame must not end the stream
                 await send(_error_reply(seq, exc))
 
+    async def reply_in_order(seq: int, exc: Exception) -> None:
+        await queue.put((seq, _error_reply(seq, exc)))  # waits behind queued frames
+
     task = asyncio.create_task(worker())
     seq = 0
-    header: tuple[float, Any] | None = None
+    pending: tuple[int, float, Any] | None = None  # a good header waiting for its image
+    skip_image = False  # the image after a bad header belongs to an answered frame
     try:
         while True:
             msg = await websocket.receive()
             if msg["type"] == "websocket.disconnect":
                 break
             if msg.get("text") is not None:
+                if pending is not None:
+                    await reply_in_order(pending[0], ValueError("header without an image"))
                 seq += 1
+                pending, skip_image = None, False
                 try:
-                    header = _header(msg["text"])
+                    pending = (seq, *_header(msg["text"]))
                 except (ValueError, ValidationError) as exc:
-                    header = None
-                    await send(_error_reply(seq, exc))
+                    skip_image = True
+                    await reply_in_order(seq, exc)
                 continue
-            if header is None:
-                await send(_error_reply(seq, ValueError("send the JSON header before each image")))
+            if skip_image:
+                skip_image = False
                 continue
-            (t, odo), header = header, None
+            if pending is None:
+                seq += 1
+                await reply_in_order(seq, ValueError("send the JSON header before each image"))
+                continue
+            (fseq, t, odo), pending = pending, None
             try:
-                queue.put_nowait((seq, t, odo, msg.get("bytes") or b""))
+                queue.put_nowait((fseq, t, odo, msg.get("bytes") or b""))
             except asyncio.QueueFull:
                 app.state.metrics.ws_overflow.inc()
-                await send({"type": "overflow", "seq": seq, "timestamp": t,
+                await send({"type": "overflow", "seq": fseq, "timestamp": t,
                             "message": f"server queue full ({queue.maxsize} frames): frame not processed, slow down"})  # fmt: skip
     except WebSocketDisconnect:
         pass
