@@ -123,7 +123,7 @@ def _error_model_config(args: argparse.Namespace) -> Any:
 
     cfg = ErrorModelConfig()
     grouping = None if args.grouping == "none" else args.grouping
-    return replace(cfg, fit_on=args.fit_on, grouping=grouping)
+    return replace(cfg, fit_on=args.fit_on, grouping=grouping, records=args.records)
 
 
 def cmd_build_error_models(args: argparse.Namespace) -> int:
@@ -222,6 +222,8 @@ def _error_model_args(s: argparse.ArgumentParser) -> None:
                    help="db: model of m from pairs where m is the database; query: the paper's literal reading")  # fmt: skip
     s.add_argument("--grouping", choices=["pair_kind", "query_condition", "condition_pair", "none"],
                    default="pair_kind", help="what besides n_kpm the models condition on")  # fmt: skip
+    s.add_argument("--records", choices=["winners", "pairs"], default="winners",
+                   help="winners: each frame's best pair among all other traversals (as served); pairs: every pair")  # fmt: skip
     s.add_argument("--pair-stride", type=_positive_int, default=1,
                    help="record every N-th frame of each query traversal (long traversals)")  # fmt: skip
 

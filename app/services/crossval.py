@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -228,6 +229,52 @@ def collect_pair_records(
         if progress is not None:
             progress(k + 1, len(pairs), f"{q} -> {m}")
     return ErrorRecords.concat(parts)
+
+
+def winner_run(runs: Sequence[QueryRun]) -> QueryRun:
+    """Per frame, the pair whose database won: most inliers among the fixes (else among all).
+
+    ``runs`` are one query traversal's pair runs against each database traversal, on
+    the same frames. The result is what localizing against all of them at once gives
+    (per-traversal retrieval is the same top-n either way), built without matching again.
+    """
+    if not runs:
+        raise ValueError("no pair runs to pick winners from")
+    first = runs[0]
+    kpm = np.stack([r.n_kpm for r in runs])  # (M, N)
+    ok = np.stack([r.ok for r in runs])
+    score = np.where(ok, kpm, -1)  # a fix beats every no-fix
+    pick = np.where(ok.any(axis=0), score.argmax(axis=0), kpm.argmax(axis=0))
+    cols = np.arange(kpm.shape[1])
+
+    def take(name: str) -> npt.NDArray[Any]:
+        return np.stack([getattr(r, name) for r in runs])[pick, cols]
+
+    return QueryRun(
+        first.query_traversal, first.query_condition, tuple(t for r in runs for t in r.database),
+        first.timestamp, first.true_xy, first.true_heading, take("status"), take("fix_xy"),
+        take("match_traversal"), take("match_heading"), take("n_kpm"), first.corrupted,
+    )  # fmt: skip
+
+
+def collect_winner_records(
+    localizer: Localizer,
+    traversals: Sequence[str],
+    cache_dir: Path,
+    progress: Progress | None = None,
+    workers: int = 2,
+    stride: int = 1,
+) -> ErrorRecords:
+    """Per query traversal q, the winners of its pair runs against every other traversal."""
+    bundle = localizer.bundle
+    conditions = {t: bundle.info(t).condition for t in bundle.traversal_names()}
+    pairs = [(q, m) for q in traversals for m in traversals if q != m]
+    runs: dict[str, list[QueryRun]] = {q: [] for q in traversals}
+    for k, (q, m) in enumerate(pairs):
+        runs[q].append(pair_run(localizer, cache_dir, q, m, workers, stride))
+        if progress is not None:
+            progress(k + 1, len(pairs), f"{q} -> {m}")
+    return ErrorRecords.concat([winner_run(r).to_records(conditions) for r in runs.values() if r])
 
 
 def database_signature(database: Sequence[str]) -> str:

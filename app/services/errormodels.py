@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -28,10 +28,16 @@ from app.domain.condition import ConditionClassifier, image_statistics
 from app.domain.error_model.base import Uncertainty
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.evaluate import score_records
-from app.domain.error_model.fit import fit_error_models
+from app.domain.error_model.fit import fit_error_models, fit_traversal
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
-from app.services.crossval import Progress, collect_pair_records, query_run, records_key
+from app.services.crossval import (
+    Progress,
+    collect_pair_records,
+    collect_winner_records,
+    query_run,
+    records_key,
+)
 from app.services.localization import Localizer, LocalizerConfig
 from app.storage.atomic import atomic_write_json
 from app.storage.bundle import MapBundle, open_bundle
@@ -158,9 +164,11 @@ class Workspace:
         return {t: self.bundle.info(t).condition for t in self.bundle.traversal_names()}
 
     def pair_records(
-        self, traversals: Sequence[str], progress: Progress | None = None
+        self, traversals: Sequence[str], progress: Progress | None = None, source: str = "pairs"
     ) -> ErrorRecords:
-        return collect_pair_records(
+        """Cross-validation records among ``traversals``: every pair, or each frame's winner."""
+        collect = collect_winner_records if source == "winners" else collect_pair_records
+        return collect(
             self.localizer, traversals, self.cache_dir, progress, self.workers, self.stride
         )
 
@@ -180,6 +188,47 @@ class Workspace:
             stats = condition_statistics(self.bundle, query, self.cache_dir)
             est = classifier.predict(stats[::stride])
         return run.to_records(self.conditions, est)
+
+
+MIN_OWN_FIXES = 50
+
+
+def fit_models(
+    records: ErrorRecords,
+    config: ErrorModelConfig,
+    database: Sequence[str],
+    fitted_at: str | None = None,
+) -> dict[str, TraversalErrorModel]:
+    """A model for every database traversal, also those that (almost) never win.
+
+    With ``records="winners"`` a traversal that another one of its lane and condition
+    always beats has few records of its own. It gets a model fitted on every
+    traversal's winners instead (its ``data.borrowed`` says so): it is served only in
+    the rare case it wins, and then it wins the way the others do.
+    """
+    ok = records.only_ok()
+    keys = ok.db_traversal if config.fit_on == "db" else ok.query_traversal
+    own = [t for t in database if int((keys == t).sum()) >= MIN_OWN_FIXES]
+    if not own:
+        own = [t for t in database if (keys == t).any()]
+    models = fit_error_models(records, config, fitted_at=fitted_at, traversals=own)
+    column = "db_traversal" if config.fit_on == "db" else "query_traversal"
+    for t in database:
+        if t in models:
+            continue
+        relabeled = replace(records, **{column: np.full(len(records), t)})
+        model = fit_traversal(relabeled, t, config, fitted_at)
+        model.data["borrowed"] = (
+            f"fewer than {MIN_OWN_FIXES} fixes of its own: fitted on all traversals' records"
+        )
+        seen = np.concatenate([
+            records.db_condition[records.db_traversal == t],
+            records.query_condition[records.query_traversal == t],
+        ])  # fmt: skip
+        if seen.size:  # its own condition, not the majority of the borrowed records
+            model.data["condition"] = str(seen[0])
+        models[t] = model
+    return models
 
 
 def score(
@@ -207,8 +256,8 @@ def evaluate_heldout(
     query_stride: int = 1,
 ) -> dict[str, Any]:
     """Fit on ``database`` alone, score each query traversal localized against it."""
-    fit_records = ws.pair_records(database, progress)
-    models = fit_error_models(fit_records, config, fitted_at=_now())
+    fit_records = ws.pair_records(database, progress, config.records)
+    models = fit_models(fit_records, config, database, fitted_at=_now())
     clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
     out: dict[str, Any] = {}
     for q in queries:
@@ -246,12 +295,17 @@ def evaluate_calibration(
     config = config or ErrorModelConfig()
     ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
     report = evaluate_heldout(ws, queries, database, config, progress)
-    if paper_literal:
-        from dataclasses import replace
-
-        literal = evaluate_heldout(ws, queries, database, replace(config, fit_on="query"))
-        for q in queries:
-            report[q]["paper_literal"] = {k: literal[q][k] for k in KINDS if k in literal[q]}
+    if paper_literal:  # the same held-out queries scored with the paper's records
+        readings = {
+            "paper_literal": replace(config, fit_on="query", records="pairs"),
+            "all_pairs": replace(config, fit_on="db", records="pairs"),
+        }
+        for name, cfg in readings.items():
+            if cfg == config:
+                continue
+            other = evaluate_heldout(ws, queries, database, cfg)
+            for q in queries:
+                report[q][name] = {k: other[q][k] for k in KINDS if k in other[q]}
     if out_dir is not None:
         write_calibration_artifacts(
             report, Path(out_dir), title=f"{bundle.manifest.name}: held out {', '.join(queries)}"
@@ -316,8 +370,8 @@ def build_error_models(
     with store.writer_lock():
         store.clean_staging()
         ws = Workspace.open(bundle, database, stride=pair_stride)
-        records = ws.pair_records(database, progress)
-        models = fit_error_models(records, config, fitted_at=_now())
+        records = ws.pair_records(database, progress, config.records)
+        models = fit_models(records, config, database, fitted_at=_now())
         clf = fit_condition_classifier(bundle, database, ws.cache_dir)
         check = _self_check(ws, database, config) if self_check and len(database) >= 3 else {}
         version, staging = store.stage()

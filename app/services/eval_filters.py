@@ -29,7 +29,6 @@ import numpy as np
 import numpy.typing as npt
 
 from app.domain.error_model.config import ErrorModelConfig
-from app.domain.error_model.fit import fit_error_models
 from app.domain.filters import (
     FILTER_PRESETS,
     GaussianSumFilter,
@@ -40,7 +39,12 @@ from app.domain.filters import (
 from app.domain.filters.credibility import belief_position, credible_level
 from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
 from app.services.crossval import QueryRun, ego_error
-from app.services.errormodels import Workspace, condition_statistics, fit_condition_classifier
+from app.services.errormodels import (
+    Workspace,
+    condition_statistics,
+    fit_condition_classifier,
+    fit_models,
+)
 from app.storage.bundle import open_bundle
 
 log = logging.getLogger("credloc.eval_filters")
@@ -208,7 +212,8 @@ def evaluate_filters(
     if len(database) < 2:
         raise ValueError("need at least two database traversals besides the queries")
     ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
-    models = fit_error_models(ws.pair_records(database), config or ErrorModelConfig())
+    config = config or ErrorModelConfig()
+    models = fit_models(ws.pair_records(database, source=config.records), config, database)
     clf = fit_condition_classifier(bundle, database, ws.cache_dir)
     report: dict[str, Any] = {}
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.services.crossval import pair_run
+from app.services.crossval import QueryRun, pair_run, winner_run
 from app.services.errormodels import Workspace, build_error_models, load_current
 from app.storage.bundle import open_bundle
 
@@ -58,6 +58,7 @@ def test_a_strided_build_commits_a_version_that_says_so(tiny: Path) -> None:
     now = load_current(open_bundle(tiny))
     assert now is not None and before is not None and now.version != before.version
     assert now.meta["pair_stride"] == 2 and now.meta["n_records"] > 0
+    assert now.meta["config"]["records"] == "winners"  # the default
 
 
 def test_evaluate_calibration_cli_prints_the_documented_shape(tiny: Path) -> None:
@@ -95,3 +96,42 @@ def test_evaluate_refuses_an_unknown_query_traversal(tiny: Path) -> None:
     proc = credloc("evaluate", "calibration", str(tiny), "--queries", "nope", "--json")
     assert proc.returncode != 0
     assert "nope" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def _run(db: str, n_kpm: list[int], ok: list[bool], x: float) -> QueryRun:
+    n = len(n_kpm)
+    status = np.array(["ok" if o else "no_fix" for o in ok])
+    fix = np.where(np.array(ok)[:, None], np.c_[np.full(n, x), np.zeros(n)], np.nan)
+    return QueryRun("q", "day", (db,), np.arange(n, dtype=float), np.zeros((n, 2)),
+                    np.zeros(n), status, fix, np.where(ok, db, "").astype(np.str_),
+                    np.zeros(n), np.array(n_kpm), np.zeros(n, bool))  # fmt: skip
+
+
+def test_winner_run_picks_the_most_inliers_among_fixes_per_frame() -> None:
+    a = _run("a", [50, 10, 90, 5], [True, False, True, False], 1.0)
+    b = _run("b", [40, 30, 95, 8], [True, True, False, False], 2.0)
+    w = winner_run([a, b])
+    assert w.match_traversal.tolist() == ["a", "b", "a", ""]
+    assert w.n_kpm.tolist() == [50, 30, 90, 8]  # frame 2: b's 95 is no fix; frame 3: best no-fix
+    assert w.status.tolist() == ["ok", "ok", "ok", "no_fix"]
+    assert w.fix_xy[:3, 0].tolist() == [1.0, 2.0, 1.0] and np.isnan(w.fix_xy[3]).all()
+    assert set(w.database) == {"a", "b"}
+
+
+def test_a_traversal_that_never_wins_borrows_everyone_s_records() -> None:
+    from app.domain.error_model.config import ErrorModelConfig
+    from app.domain.error_model.records import ErrorRecords
+    from app.services.errormodels import MIN_OWN_FIXES, fit_models
+
+    rng = np.random.default_rng(0)
+    n = 4 * MIN_OWN_FIXES
+    recs = ErrorRecords(
+        n_kpm=rng.integers(30, 500, n), err_ego=rng.normal(0, 1, (n, 2)),
+        db_traversal=np.array(["a"] * (n - 3) + ["c"] * 3), query_traversal=np.full(n, "b"),
+        db_condition=np.full(n, "day"), query_condition=np.full(n, "day"), status=np.full(n, "ok"),
+    )  # fmt: skip
+    models = fit_models(recs, ErrorModelConfig(grouping=None), ["a", "c", "d"])
+    assert set(models) == {"a", "c", "d"}
+    assert "borrowed" not in models["a"].data
+    assert "borrowed" in models["c"].data and "borrowed" in models["d"].data
+    assert models["d"].data["n_fix"] == n

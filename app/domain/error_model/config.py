@@ -16,6 +16,7 @@ from app.domain.error_model.gmm import GmmConfig
 from app.domain.error_model.groups import check_grouping
 
 FIT_ON = ("db", "query")
+RECORD_SOURCES = ("winners", "pairs")
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,6 +30,13 @@ class ErrorModelConfig:
         "query": the paper's literal reading, fitted on the records where m is the
         *query* against every other traversal.
     grouping : group covariate (see ``groups.py``), None for (traversal, n_kpm) only
+    records : which cross-validation records are fitted. "winners" (default): for
+        every query frame, the pair whose database traversal won among all the other
+        database traversals (most inliers), as the service picks it; a model is then
+        fitted on the fixes its traversal actually wins, with the selection effect of
+        the max-over-traversals included. "pairs": every ordered pair (q, m) on its
+        own, the paper's records, which also hold the m a query would never pick
+        (another lane, another condition) and so overstate the error of the winners.
     shrinkage_strength : kappa, in pseudo-records: a group cell with n own records
         gives them weight n / (n + kappa) and borrows the rest (see ``fit.py``)
     gmm : None skips the GMM (Gaussian model only)
@@ -39,6 +47,7 @@ class ErrorModelConfig:
     gmm: GmmConfig | None = field(default_factory=GmmConfig)
     levels: tuple[float, ...] = DEFAULT_LEVELS
     fit_on: str = "db"
+    records: str = "winners"
     grouping: str | None = "pair_kind"
     shrinkage_strength: float = 10.0
 
@@ -46,6 +55,8 @@ class ErrorModelConfig:
         object.__setattr__(self, "levels", tuple(float(c) for c in check_levels(self.levels)))
         if self.fit_on not in FIT_ON:
             raise ValueError(f"fit_on must be one of {FIT_ON}, got {self.fit_on!r}")
+        if self.records not in RECORD_SOURCES:
+            raise ValueError(f"records must be one of {RECORD_SOURCES}, got {self.records!r}")
         check_grouping(self.grouping)
         if self.shrinkage_strength < 0:
             raise ValueError("shrinkage_strength must be >= 0")
@@ -57,6 +68,7 @@ class ErrorModelConfig:
             "gmm": None if self.gmm is None else self.gmm.to_dict(),
             "levels": list(self.levels),
             "fit_on": self.fit_on,
+            "records": self.records,
             "grouping": self.grouping,
             "shrinkage_strength": self.shrinkage_strength,
         }
@@ -70,6 +82,7 @@ class ErrorModelConfig:
                 gmm=None if d["gmm"] is None else GmmConfig.from_dict(d["gmm"]),
                 levels=tuple(d["levels"]),
                 fit_on=d["fit_on"],
+                records=d.get("records", "pairs"),  # files from before the option
                 grouping=d["grouping"],
                 shrinkage_strength=float(d["shrinkage_strength"]),
             )
