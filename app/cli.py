@@ -183,7 +183,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def ensure_demo_map(map_dir: Path) -> None:
+def ensure_demo_map(map_dir: Path, preset: str = "demo") -> None:
     """Make the built-in demo map servable: simulate, build, fit, each only if missing.
 
     Every step is resumable, so an interrupted first start picks up where it stopped.
@@ -204,7 +204,7 @@ def ensure_demo_map(map_dir: Path) -> None:
         from app.sim.presets import simulate_bundle
 
         log.warning("no demo map at %s: simulating one (under a minute)", map_dir)
-        simulate_bundle("demo", map_dir, seed=0, overwrite=True)
+        simulate_bundle(preset, map_dir, seed=0, overwrite=True)
     try:
         open_bundle(map_dir, require=("features", "index"))
     except BundleError:

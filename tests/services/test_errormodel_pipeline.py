@@ -135,3 +135,18 @@ def test_a_traversal_that_never_wins_borrows_everyone_s_records() -> None:
     assert "borrowed" not in models["a"].data
     assert "borrowed" in models["c"].data and "borrowed" in models["d"].data
     assert models["d"].data["n_fix"] == n
+
+
+def test_the_demo_bootstrap_builds_a_servable_map_and_resumes(tmp_path: Path) -> None:
+    """What `make serve` does on a fresh clone (with the tiny preset for speed)."""
+    from app.cli import ensure_demo_map
+
+    root = tmp_path / "demo"
+    ensure_demo_map(root, preset="tiny")
+    bundle = open_bundle(root, require=("features", "index"))
+    first = load_current(bundle)
+    assert first is not None and set(first.models) == set(bundle.traversal_names("database"))
+    (root / "error_models" / "CURRENT").unlink()  # an interrupted first start
+    ensure_demo_map(root, preset="tiny")  # keeps the map, fits the models again
+    again = load_current(open_bundle(root))
+    assert again is not None and again.version != first.version
