@@ -63,13 +63,16 @@ class FilterRun:
     level_of_truth: npt.NDArray[np.float64]  # (N,) smallest credible level holding the truth
     started: npt.NDArray[np.bool_]
 
-    def d_err(self, truth: npt.NDArray[np.float64]) -> float:
+    def d_err(self, truth: npt.NDArray[np.float64]) -> float | None:
+        """Mean distance error over the frames after the first fix; None if there was none."""
         s = self.started
+        if not s.any():
+            return None
         return float(np.mean(np.linalg.norm(self.mean_xy[s] - truth[s], axis=1)))
 
-    def credibility(self) -> dict[str, float]:
+    def credibility(self) -> dict[str, float | None]:
         lv = self.level_of_truth[self.started]
-        return {str(c): float(np.mean(lv <= c)) for c in LEVELS}
+        return {str(c): float(np.mean(lv <= c)) if lv.size else None for c in LEVELS}
 
 
 def motion_preset(run: QueryRun) -> SpfConfig:
@@ -134,6 +137,10 @@ def _validation_errors(
     return np.concatenate(errs) if errs else np.zeros((0, 2))
 
 
+def _or_inf(x: float | None) -> float:
+    return float("inf") if x is None else x
+
+
 def ws_query_run(
     ws: Workspace, query: str, database: Sequence[str], corrupt: Any = None
 ) -> QueryRun:
@@ -172,9 +179,11 @@ def tune_constant_cov(
     val = ws_query_run(ws, held, [t for t in database if t != held])
     best = min(
         SCALE_GRID,
-        key=lambda s: run_filter(
-            val, constant_noise(val, s * base, None), config, False, "tune"
-        ).d_err(val.true_xy),
+        key=lambda s: _or_inf(
+            run_filter(val, constant_noise(val, s * base, None), config, False, "tune").d_err(
+                val.true_xy
+            )
+        ),
     )
     k = min(3, max(1, len(errs) // 10))
     sk = SkGmm(k, covariance_type="full", reg_covar=0.25, random_state=0).fit(errs)
@@ -229,7 +238,11 @@ def evaluate_filters(
             run_filter(run, model_noise(run, models, est, "gmm"), spf_cfg, True, METHODS[3]),
         ]
         report[q] = {
-            r.method: {"d_err_m": r.d_err(run.true_xy), "credibility": r.credibility()}
+            r.method: {
+                "d_err_m": r.d_err(run.true_xy),
+                "credibility": r.credibility(),
+                "n_scored": int(r.started.sum()),
+            }
             for r in runs
         }
         report[q]["measurement"] = _measurement_stats(run)
@@ -247,7 +260,7 @@ def _measurement_stats(run: QueryRun) -> dict[str, Any]:
     return {
         "n_frames": int(len(ok)),
         "fix_rate": float(ok.mean()),
-        "mean_error_m": float(err.mean()) if err.size else float("nan"),
+        "mean_error_m": float(err.mean()) if err.size else None,
         "corrupted_fraction": float(run.corrupted.mean()),
         "condition": run.query_condition,
     }

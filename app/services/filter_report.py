@@ -22,6 +22,11 @@ METHOD_NAMES = {
 }
 
 
+def _num(x: float | None, fmt: str, scale: float = 1.0) -> str:
+    """A number for the table; n/a where nothing was scored (no fix at all)."""
+    return "n/a" if x is None else fmt.format(scale * x)
+
+
 def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
     """Rows: methods; per query traversal: d_err (m) and credibility 68/95/99.7 (%)."""
     queries = list(report)
@@ -31,7 +36,7 @@ def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
     )
     lines = [
         f"Measurements{' with ' + corrupt + ' corruption' if corrupt else ''} — mean measurement error: "
-        + " / ".join(f"{report[q]['measurement']['mean_error_m']:.2f} m" for q in queries),
+        + " / ".join(_num(report[q]["measurement"]["mean_error_m"], "{:.2f} m") for q in queries),
         "",
         head + " |",
         "|---|" + "---:|---|" * len(queries),
@@ -40,8 +45,10 @@ def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
         cells = []
         for q in queries:
             r = report[q][key]
-            cred = " / ".join(f"{100 * r['credibility'][c]:.1f}" for c in ("0.68", "0.95", "0.997"))
-            cells.append(f"{r['d_err_m']:.2f} | {cred}")
+            cred = " / ".join(
+                _num(r["credibility"][c], "{:.1f}", 100.0) for c in ("0.68", "0.95", "0.997")
+            )
+            cells.append(f"{_num(r['d_err_m'], '{:.2f}')} | {cred}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -150,3 +150,22 @@ def test_the_demo_bootstrap_builds_a_servable_map_and_resumes(tmp_path: Path) ->
     ensure_demo_map(root, preset="tiny")  # keeps the map, fits the models again
     again = load_current(open_bundle(root))
     assert again is not None and again.version != first.version
+
+
+@pytest.mark.parametrize("kind", ["blur", "saltpepper"])
+def test_evaluate_filters_with_corrupted_frames(tiny: Path, kind: str) -> None:
+    from app.services.eval_filters import evaluate_filters
+
+    query = open_bundle(tiny).traversal_names("query")[0]
+    report = evaluate_filters(tiny, [query], corrupt=kind, out_dir=tiny / "out")[query]
+    json.loads(json.dumps(report, allow_nan=False))  # valid JSON: no NaN even without fixes
+    assert 0.0 < report["measurement"]["corrupted_fraction"] <= 0.5
+    for name in ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf"):
+        m = report[name]
+        # the tiny night query has 1 fix in 6 frames: corrupting half can leave none
+        if m["n_scored"] == 0:
+            assert m["d_err_m"] is None and set(m["credibility"].values()) == {None}
+        else:
+            assert m["d_err_m"] >= 0.0
+    with pytest.raises(ValueError, match="unknown corruption"):
+        evaluate_filters(tiny, [query], corrupt="fog")
