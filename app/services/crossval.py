@@ -210,6 +210,28 @@ def pair_run(
     return run
 
 
+def _pair_runs(
+    localizer: Localizer,
+    traversals: Sequence[str],
+    cache_dir: Path,
+    progress: Progress | None,
+    workers: int,
+    stride: int,
+) -> dict[str, list[QueryRun]]:
+    """The pair run of every ordered pair (q, m), q != m, grouped by query traversal."""
+    pairs = [(q, m) for q in traversals for m in traversals if q != m]
+    runs: dict[str, list[QueryRun]] = {q: [] for q in traversals}
+    for k, (q, m) in enumerate(pairs):
+        runs[q].append(pair_run(localizer, cache_dir, q, m, workers, stride))
+        if progress is not None:
+            progress(k + 1, len(pairs), f"{q} -> {m}")
+    return runs
+
+
+def _conditions(bundle: MapBundle) -> dict[str, str]:
+    return {t: bundle.info(t).condition for t in bundle.traversal_names()}
+
+
 def collect_pair_records(
     localizer: Localizer,
     traversals: Sequence[str],
@@ -219,16 +241,9 @@ def collect_pair_records(
     stride: int = 1,
 ) -> ErrorRecords:
     """Records of every ordered pair (q, m), q != m, of ``traversals``."""
-    bundle = localizer.bundle
-    conditions = {t: bundle.info(t).condition for t in bundle.traversal_names()}
-    pairs = [(q, m) for q in traversals for m in traversals if q != m]
-    parts = []
-    for k, (q, m) in enumerate(pairs):
-        run = pair_run(localizer, cache_dir, q, m, workers, stride)
-        parts.append(run.to_records(conditions))
-        if progress is not None:
-            progress(k + 1, len(pairs), f"{q} -> {m}")
-    return ErrorRecords.concat(parts)
+    runs = _pair_runs(localizer, traversals, cache_dir, progress, workers, stride)
+    conditions = _conditions(localizer.bundle)
+    return ErrorRecords.concat([r.to_records(conditions) for rs in runs.values() for r in rs])
 
 
 def winner_run(runs: Sequence[QueryRun]) -> QueryRun:
@@ -266,14 +281,8 @@ def collect_winner_records(
     stride: int = 1,
 ) -> ErrorRecords:
     """Per query traversal q, the winners of its pair runs against every other traversal."""
-    bundle = localizer.bundle
-    conditions = {t: bundle.info(t).condition for t in bundle.traversal_names()}
-    pairs = [(q, m) for q in traversals for m in traversals if q != m]
-    runs: dict[str, list[QueryRun]] = {q: [] for q in traversals}
-    for k, (q, m) in enumerate(pairs):
-        runs[q].append(pair_run(localizer, cache_dir, q, m, workers, stride))
-        if progress is not None:
-            progress(k + 1, len(pairs), f"{q} -> {m}")
+    runs = _pair_runs(localizer, traversals, cache_dir, progress, workers, stride)
+    conditions = _conditions(localizer.bundle)
     return ErrorRecords.concat([winner_run(r).to_records(conditions) for r in runs.values() if r])
 
 

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,31 +20,17 @@ import numpy.typing as npt
 
 from app.domain.features.vlad import VladVocabulary, VocabularyError
 from app.domain.retrieval.faiss_index import FaissTraversalIndex
-from app.storage.atomic import atomic_write_json
+from app.storage.atomic import atomic_write, atomic_write_json
 
 VOCABULARY_JSON = "vocabulary.json"
 VOCABULARY_NPZ = "vocabulary.npz"
-
-
-def _atomic_save(path: Path, write: object) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)  # type: ignore[operator]
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_global_descriptors(path: str | Path, descriptors: npt.NDArray[np.floating]) -> None:
     arr = np.ascontiguousarray(descriptors, dtype=np.float32)
     if arr.ndim != 2:
         raise ValueError(f"global descriptors must be (N, d), got {arr.shape}")
-    _atomic_save(Path(path), lambda fh: np.save(fh, arr, allow_pickle=False))
+    atomic_write(Path(path), lambda fh: np.save(fh, arr, allow_pickle=False))
 
 
 def load_global_descriptors(path: str | Path, mmap: bool = False) -> npt.NDArray[np.float32]:
@@ -74,7 +58,7 @@ def save_vocabulary(directory: str | Path, vocab: VladVocabulary) -> Path:
     directory = Path(directory)
     meta, arrays = vocab.to_dict()
     npz = directory / VOCABULARY_NPZ
-    _atomic_save(npz, lambda fh: np.savez(fh, **arrays))
+    atomic_write(npz, lambda fh: np.savez(fh, **arrays))
     meta = {**meta, "arrays": VOCABULARY_NPZ, "sha256": _sha256(npz)}
     atomic_write_json(directory / VOCABULARY_JSON, meta)
     return directory / VOCABULARY_JSON

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import struct
-import zlib
-
 import cv2
 import numpy as np
 import pytest
@@ -12,24 +9,7 @@ import pytest
 from app.domain import imageio
 from app.domain.errors import DecompressionBomb, ImageDecodeError, ImageTooLarge
 from app.domain.imageio import ImageLimits, decode_image, load_image, normalize_image, read_header
-
-
-def _encode(img: np.ndarray, ext: str = ".png") -> bytes:
-    ok, buf = cv2.imencode(ext, img)
-    assert ok
-    return buf.tobytes()
-
-
-def _png_declaring(width: int, height: int) -> bytes:
-    """A tiny PNG whose header declares width x height grey pixels (a bomb)."""
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        crc = zlib.crc32(kind + data) & 0xFFFFFFFF
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
-
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    idat = zlib.compress(b"\x00" * 64)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+from tests.helpers import encode, png_declaring
 
 
 @pytest.fixture
@@ -51,7 +31,7 @@ def test_any_image_normalises_to_the_working_resolution(
 ) -> None:
     peak = 4095 if dtype == np.uint16 else 255  # 12-bit data in a 16-bit container
     img = cv2.GaussianBlur(rng.integers(0, peak, shape).astype(dtype), (5, 5), 1)
-    out = load_image(_encode(img, ext), long_side=640)
+    out = load_image(encode(img, ext), long_side=640)
     assert out.dtype == np.float32 and out.ndim == 2
     assert max(out.shape) == 640
     assert out.shape[0] / out.shape[1] == pytest.approx(shape[0] / shape[1], rel=0.01)
@@ -61,21 +41,21 @@ def test_any_image_normalises_to_the_working_resolution(
 
 def test_sixteen_bit_png_keeps_its_depth(rng: np.random.Generator) -> None:
     img = rng.integers(0, 60000, (64, 80)).astype(np.uint16)
-    decoded = decode_image(_encode(img))
+    decoded = decode_image(encode(img))
     assert decoded.dtype == np.uint16
     np.testing.assert_array_equal(decoded, img)
 
 
 def test_grey_and_colour_versions_normalise_alike(scene: np.ndarray) -> None:
     grey = cv2.cvtColor(scene, cv2.COLOR_BGR2GRAY)
-    a = normalize_image(decode_image(_encode(scene)))
-    b = normalize_image(decode_image(_encode(grey)))
+    a = normalize_image(decode_image(encode(scene)))
+    b = normalize_image(decode_image(encode(grey)))
     assert np.abs(a - b).max() < 2.0 / 255.0
 
 
 def test_jpeg_reduced_decoding_keeps_at_least_the_working_size(rng: np.random.Generator) -> None:
     img = rng.integers(0, 255, (1500, 2600), dtype=np.uint8)
-    reduced = decode_image(_encode(img, ".jpg"), grayscale=True, reduce_to=640)
+    reduced = decode_image(encode(img, ".jpg"), grayscale=True, reduce_to=640)
     assert 640 <= max(reduced.shape) < 2600
     assert max(normalize_image(reduced, 640).shape) == 640
 
@@ -90,7 +70,7 @@ def test_undecodable_bytes_raise_image_decode_error(data: bytes) -> None:
 
 
 def test_truncated_jpeg_is_a_decode_error(scene: np.ndarray) -> None:
-    data = _encode(scene, ".jpg")
+    data = encode(scene, ".jpg")
     with pytest.raises(ImageDecodeError):
         decode_image(data[:200])
 
@@ -98,13 +78,13 @@ def test_truncated_jpeg_is_a_decode_error(scene: np.ndarray) -> None:
 def test_image_over_the_pixel_limit_is_too_large(rng: np.random.Generator) -> None:
     noise = rng.integers(0, 255, (200, 300), dtype=np.uint8)  # incompressible: not a bomb
     with pytest.raises(ImageTooLarge) as info:
-        decode_image(_encode(noise), ImageLimits(max_pixels=50_000))
+        decode_image(encode(noise), ImageLimits(max_pixels=50_000))
     assert not isinstance(info.value, DecompressionBomb)
     assert info.value.code == "image_too_large"
 
 
 def test_side_and_byte_limits() -> None:
-    data = _encode(np.zeros((10, 400), np.uint8))
+    data = encode(np.zeros((10, 400), np.uint8))
     with pytest.raises(ImageTooLarge):
         decode_image(data, ImageLimits(max_side=300))
     with pytest.raises(ImageTooLarge):
@@ -119,7 +99,7 @@ def test_decompression_bomb_is_refused_before_decoding(
         raise AssertionError("pixels must not be decoded for a bomb")
 
     monkeypatch.setattr(imageio.cv2, "imdecode", no_decode)
-    bomb = _png_declaring(side, side)
+    bomb = png_declaring(side, side)
     assert len(bomb) < 200
     with pytest.raises(DecompressionBomb) as info:
         decode_image(bomb)
@@ -128,7 +108,7 @@ def test_decompression_bomb_is_refused_before_decoding(
 
 
 def test_header_is_read_without_pixels() -> None:
-    h = read_header(_png_declaring(640, 480))
+    h = read_header(png_declaring(640, 480))
     assert (h.width, h.height, h.format) == (640, 480, "PNG")
 
 
