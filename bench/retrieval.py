@@ -8,6 +8,10 @@ localizer's retrieve stage, without the VLAD encoding). Recall is the fraction o
 exact (IndexFlatIP) per-traversal top-n that the index returns.
 
     .venv/bin/python bench/retrieval.py [--images 127000] [--traversals 9] [--dim 512]
+        [--nprobe 16,32,64] [--ef-search 32,64]
+
+``--nprobe`` / ``--ef-search`` add rows for those search settings of the IVF / HNSW
+indexes (the first row of each kind is its default).
 
 Prints a markdown table (ms per query, p50 / p95) and the recall of each kind.
 """
@@ -79,6 +83,8 @@ def main() -> None:
     ap.add_argument("--top-n", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--kinds", default="flat,ivf,hnsw")
+    ap.add_argument("--nprobe", default="", help="IVF nprobe values to sweep, e.g. 16,32,64")
+    ap.add_argument("--ef-search", default="", help="HNSW efSearch values to sweep, e.g. 32,64")
     args = ap.parse_args()
     faiss.omp_set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -96,9 +102,16 @@ def main() -> None:
         build_s = time.perf_counter() - t0
         exact = exact or (retr if kind == "flat" else PerTraversalRetriever(
             {t: build_index(v, "flat") for t, v in zip(names, trav, strict=True)}, ids))  # fmt: skip
-        ms = time_queries(retr, queries, args.top_n)
-        rows.append((kind, np.percentile(ms, 50), np.percentile(ms, 95),
-                     recall(retr, exact, queries[:200], args.top_n), build_s))  # fmt: skip
+        sweep = {"ivf": ("nprobe", args.nprobe), "hnsw": ("ef_search", args.ef_search)}
+        param, values = sweep.get(kind, ("", ""))
+        for value in [None] + [int(v) for v in values.split(",") if v]:
+            if value is not None:
+                for index in retr.indexes.values():
+                    index.set_search_params(**{param: value})
+            label = kind if value is None else f"{kind} {param}={value}"
+            ms = time_queries(retr, queries, args.top_n)
+            rows.append((label, np.percentile(ms, 50), np.percentile(ms, 95),
+                         recall(retr, exact, queries[:200], args.top_n), build_s))  # fmt: skip
     print(f"\nRetrieval: {places * args.traversals:,} map images in {args.traversals} traversals, "
           f"{args.dim}-d, top-{args.top_n} of each ({args.top_n * args.traversals} candidates), "
           f"{args.threads} threads, synthetic route descriptors\n")  # fmt: skip

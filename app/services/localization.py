@@ -26,7 +26,6 @@ import torch
 
 from app.domain.features.base import LocalFeatureSet
 from app.domain.features.presets import DEFAULT_PRESET, FeaturePreset, get_preset, make_extractor
-from app.domain.features.xfeat import configure_torch_threads
 from app.domain.imageio import ImageLimits, decode_image, normalize_image
 from app.domain.matching.base import PairMatches
 from app.domain.matching.mutual_nn import MutualNNMatcher
@@ -36,6 +35,7 @@ from app.domain.retrieval.candidates import (
     PerTraversalRetriever,
     PooledRetriever,
 )
+from app.domain.threads import configure_torch_threads, limit_blas_threads
 from app.domain.types import LocalizationResult, RetrievalHit, VerifiedCandidate
 from app.storage.bundle import BundleIncomplete, MapBundle
 from app.storage.features import load_padded, read_features
@@ -79,7 +79,6 @@ class LocalizerConfig:
     query_keypoints: int | None = None
     min_inliers: int | None = None
     match_threshold: float | None = None
-    match_dtype: str = "auto"
     n_verify: int = 5
     min_putative: int = 16
     ransac_threshold_px: float = 1.0  # tighter than 2 px: sharper peak at the true place
@@ -129,6 +128,7 @@ class Localizer:
         self.config = config
         self.traversals = list(traversals)
         configure_torch_threads(config.torch_threads)
+        limit_blas_threads()  # see app.domain.threads: spinning BLAS workers stall torch
         self.vocabulary = load_vocabulary(bundle.vocabulary_dir)
         if self.vocabulary.meta.get("stage") == "centroids":
             raise BundleIncomplete(f"{bundle.root}: vocabulary has no PCA yet; finish build-map")
@@ -141,8 +141,7 @@ class Localizer:
         self.extractor = make_extractor(preset, device=config.device)
         self.query_keypoints = config.query_keypoints or preset.query_max_keypoints
         self.matcher = MutualNNMatcher(
-            preset.match_threshold if config.match_threshold is None else config.match_threshold,
-            config.match_dtype,
+            preset.match_threshold if config.match_threshold is None else config.match_threshold
         )
         self.verifier = MagsacVerifier(config.ransac_threshold_px, config.ransac_confidence,
                                        config.ransac_max_iters)  # fmt: skip

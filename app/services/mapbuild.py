@@ -38,9 +38,9 @@ from tqdm import tqdm
 from app.domain.features.base import LocalFeatures
 from app.domain.features.presets import DEFAULT_PRESET, FeaturePreset, get_preset, make_extractor
 from app.domain.features.vlad import VladVocabulary, learn_centroids, learn_pca, vlad
-from app.domain.features.xfeat import configure_torch_threads
 from app.domain.imageio import ImageLimits, load_image
 from app.domain.retrieval.faiss_index import build_index
+from app.domain.threads import configure_torch_threads
 from app.storage.bundle import BundleError, MapBundle, open_bundle
 from app.storage.features import FeatureFileWriter, iter_features, list_image_ids
 from app.storage.globals import (

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import importlib.resources
 import io
-import os
 import threading
 from dataclasses import replace
 
@@ -23,25 +22,36 @@ from app.domain.features.base import F32, LocalFeatureSet
 
 XFEAT_DESCRIPTOR_DIM = 64
 _MIN_SIDE = 32  # XFeat crops to multiples of 32; smaller images have no feature map
-_threads_lock = threading.Lock()
-_threads_set: int | None = None
 
 
-def configure_torch_threads(n: int | None = None) -> int:
-    """Set torch's intra-op threads once per process (default: cores, at most 4).
+def _window_max(x: torch.Tensor, k: int) -> torch.Tensor:
+    """k x k max filter, stride 1, -inf padding: ``F.max_pool2d(x, k, 1, k // 2)``.
 
-    A localisation request is small, so a handful of threads saturates it; more
-    threads than cores only adds contention between concurrent requests.
+    As two separable passes of elementwise maxima over shifted views: the CPU
+    max-pool kernel parallelises over channels, and the heatmap has one.
     """
-    global _threads_set
-    n = n or max(1, min(4, os.cpu_count() or 1))
-    with _threads_lock:
-        if _threads_set != n:
-            torch.set_num_threads(n)
-            with contextlib.suppress(RuntimeError):
-                torch.set_num_interop_threads(1)  # only allowed before any parallel work
-            _threads_set = n
-    return n
+    p = k // 2
+    h, w = x.shape[-2:]
+    padded = F.pad(x, (p, p, 0, 0), value=float("-inf"))
+    rows = padded[..., :, 0:w].clone()
+    for d in range(1, k):
+        torch.maximum(rows, padded[..., :, d : d + w], out=rows)
+    padded = F.pad(rows, (0, 0, p, p), value=float("-inf"))
+    out = padded[..., 0:h, :].clone()
+    for d in range(1, k):
+        torch.maximum(out, padded[..., d : d + h, :], out=out)
+    return out
+
+
+def _nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) -> torch.Tensor:
+    """Upstream ``XFeat.NMS`` (local maxima above threshold, (B, N, 2) xy, zero-padded)."""
+    is_max = (x == _window_max(x, kernel_size)) & (x > threshold)
+    found = [k.nonzero()[..., 1:].flip(-1) for k in is_max]
+    pos = torch.zeros((x.shape[0], max(len(f) for f in found), 2), dtype=torch.long,
+                      device=x.device)  # fmt: skip
+    for b, f in enumerate(found):
+        pos[b, : len(f)] = f
+    return pos
 
 
 def _weights_path() -> str:
@@ -80,7 +90,10 @@ class XFeatLocalFeatures:
             model = XFeat(weights=state, top_k=self.max_keypoints,
                           detection_threshold=detection_threshold)  # fmt: skip
         model.dev = self.device
-        model.net.to(self.device).eval()
+        # channels-last convolutions: ~10 ms faster per 640x480 image on 2 cores, same
+        # keypoints, descriptors equal to ~1e-6
+        model.net.to(self.device, memory_format=torch.channels_last).eval()
+        model.NMS = _nms  # same keypoints; upstream's 5x5 max-pool is ~15 ms of ~50 here
         self._model = model
         self._lock = threading.Lock()  # one forward at a time: the module is not re-entrant
         self._dense_map: torch.Tensor | None = None
@@ -108,8 +121,9 @@ class XFeatLocalFeatures:
             empty = LocalFeatureSet.empty(self.descriptor_dim, (w, h))
             return replace(empty, dense=np.zeros((0, self.descriptor_dim), np.float32))
         x = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None]
+        x = x.to(self.device).contiguous(memory_format=torch.channels_last)
         with self._lock, torch.inference_mode():
-            out = self._model.detectAndCompute(x.to(self.device), top_k=k)[0]
+            out = self._model.detectAndCompute(x, top_k=k)[0]
             grid = self._dense_grid() if dense else None
         # upstream already sorts by score and drops padded (score <= 0) rows
         return LocalFeatureSet(

@@ -3,44 +3,21 @@
 With unit descriptors, similarity is the dot product. A pair (i, j) matches when j
 is i's nearest map keypoint, i is j's nearest query keypoint, and s_ij > threshold.
 
-The cost is one batched matmul S = q M_c^T over all C candidates, (C, Nq, K), and
-a row maximum along its contiguous last axis. The reverse direction never forms the
-(C, K, Nq) transpose: it is needed only for the j* that passed the forward test
-(typically a few hundred of C*Nq), so those columns are recomputed exactly as one
-small (P, D) x (D, Nq) product. The result is identical to full MNN.
+The product runs one candidate at a time, float32, over the candidate's valid rows:
+S_c = q M_c^T is (Nq, K_c), 4 MB at 1024 x 1024, so it stays in cache while both
+reductions (row argmax for the forward direction, column argmax for the reverse)
+read it. One batched (C, Nq, K) product writes ~113 MB at 27 candidates and reads it
+twice more; measured on the paper crop (1024 query keypoints, 27 candidates, 2 cores)
+the per-candidate loop takes ~40 ms against 72-80 ms for the batched float32 or
+float16 forms. Float32 is also exact: half precision changed ~1 % of the matches.
 """
 
 from __future__ import annotations
-
-import functools
 
 import numpy as np
 import torch
 
 from app.domain.matching.base import PairMatches
-
-_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
-
-
-@functools.cache
-def resolve_match_dtype(name: str = "auto") -> torch.dtype:
-    """The torch dtype of the similarity computation.
-
-    "auto" picks float16 where oneDNN has native half-precision matmul (AVX512-FP16 /
-    AMX: ~2x faster than float32 here, similarity resolution ~5e-4 near 0.8) and
-    float32 elsewhere, where half matmul on CPU is emulated and slow. bfloat16 is
-    faster still but rounds similarities to ~4e-3, which creates argmax ties.
-    """
-    if name != "auto":
-        try:
-            return _DTYPES[name]
-        except KeyError:
-            raise ValueError(f"match dtype must be auto or one of {sorted(_DTYPES)}") from None
-    try:
-        fp16_ok = bool(torch.ops.mkldnn._is_mkldnn_fp16_supported())
-    except (AttributeError, RuntimeError):
-        fp16_ok = False
-    return torch.float16 if fp16_ok else torch.float32
 
 
 class MutualNNMatcher:
@@ -50,64 +27,49 @@ class MutualNNMatcher:
     ----------
     min_similarity
         Matches need s_ij > min_similarity.
-    dtype
-        "auto", "float32", "float16" or "bfloat16" (see :func:`resolve_match_dtype`).
     """
 
-    def __init__(self, min_similarity: float = 0.82, dtype: str = "auto") -> None:
+    def __init__(self, min_similarity: float = 0.82) -> None:
         self.min_similarity = float(min_similarity)
-        self.dtype = resolve_match_dtype(dtype)
 
     @torch.inference_mode()
     def match_batch(
         self, query: torch.Tensor, candidates: torch.Tensor, counts: torch.Tensor
     ) -> list[PairMatches]:
         """Match (Nq, D) against (C, K, D) padded candidates with (C,) valid counts."""
-        q = torch.as_tensor(query).to(self.dtype)
-        m = torch.as_tensor(candidates).to(self.dtype)
-        counts = torch.as_tensor(counts, dtype=torch.long)
-        n_cand = m.shape[0]
-        if n_cand == 0 or q.shape[0] == 0 or m.shape[1] == 0:
-            return [_empty() for _ in range(n_cand)]
-        sim = torch.matmul(q, m.transpose(1, 2))  # (C, Nq, K): the one batched product
-        if self.min_similarity <= 0.0:
-            # zero padding rows would otherwise win whenever all real scores are < 0
-            pad = torch.arange(m.shape[1])[None, :] >= counts[:, None]
-            sim.masked_fill_(pad[:, None, :], float("-inf"))
-        best, j = sim.max(dim=2)  # (C, Nq)
-        c_idx, i_idx = torch.nonzero(best > self.min_similarity, as_tuple=True)
-        if c_idx.numel() == 0:
-            return [_empty() for _ in range(n_cand)]
-        j_idx = j[c_idx, i_idx]
-        back = torch.matmul(m[c_idx, j_idx], q.T)  # (P, Nq): only the columns needed
-        mutual = back.argmax(dim=1) == i_idx
-        c_idx, i_idx, j_idx = c_idx[mutual], i_idx[mutual], j_idx[mutual]
-        s = best[c_idx, i_idx].float()
-        return _split(n_cand, c_idx, i_idx, j_idx, s)
+        q = torch.as_tensor(query).to(torch.float32)
+        m = torch.as_tensor(candidates)
+        sizes = [int(k) for k in torch.as_tensor(counts).tolist()]
+        if q.shape[0] == 0:
+            return [_empty() for _ in sizes]
+        return [self._match_one(q, m[c, :k]) if k else _empty() for c, k in enumerate(sizes)]
+
+    def _match_one(self, q: torch.Tensor, m: torch.Tensor) -> PairMatches:
+        sim = torch.mm(q, m.to(torch.float32).T)  # (Nq, K)
+        best, j = sim.max(dim=1)
+        # reverse direction by value: i is j's nearest query keypoint iff s_ij equals
+        # column j's maximum (a column argmax is ~35x slower than amax on this layout)
+        col = sim.amax(dim=0)
+        i = torch.nonzero((best > self.min_similarity) & (best >= col[j])).squeeze(1)
+        j = j[i]
+        if torch.unique(j).numel() < j.numel():  # exact ties: keep the first i, as argmax
+            order = torch.argsort(j * q.shape[0] + i)
+            i, j = i[order], j[order]
+            first = torch.ones_like(j, dtype=torch.bool)
+            first[1:] = j[1:] != j[:-1]
+            i, j = i[first], j[first]
+            i, order = torch.sort(i)
+            j = j[order]
+        return PairMatches(i.numpy(), j.numpy(), best[i].numpy())
 
 
 def _empty() -> PairMatches:
     return PairMatches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
 
 
-def _split(
-    n_cand: int, c_idx: torch.Tensor, i_idx: torch.Tensor, j_idx: torch.Tensor, s: torch.Tensor
-) -> list[PairMatches]:
-    # nonzero() returns candidates in ascending order, so each is one contiguous run
-    c = c_idx.numpy()
-    bounds = np.searchsorted(c, np.arange(n_cand + 1))
-    i_np, j_np, s_np = i_idx.numpy(), j_idx.numpy(), s.numpy()
-    return [
-        PairMatches(i_np[a:b].copy(), j_np[a:b].copy(), s_np[a:b].copy())
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True)
-    ]
-
-
-def match_pair(
-    query: np.ndarray, other: np.ndarray, min_similarity: float = 0.82, dtype: str = "float32"
-) -> PairMatches:
+def match_pair(query: np.ndarray, other: np.ndarray, min_similarity: float = 0.82) -> PairMatches:
     """MNN between two descriptor sets (Nq, D) and (K, D), a convenience for tests/tools."""
     cand = torch.as_tensor(np.asarray(other, np.float32))[None]
     counts = torch.tensor([cand.shape[1]])
     q = torch.as_tensor(np.asarray(query, np.float32))
-    return MutualNNMatcher(min_similarity, dtype).match_batch(q, cand, counts)[0]
+    return MutualNNMatcher(min_similarity).match_batch(q, cand, counts)[0]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from app.domain.matching.mutual_nn import MutualNNMatcher, match_pair, resolve_match_dtype
+from app.domain.matching.mutual_nn import MutualNNMatcher, match_pair
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -74,7 +74,7 @@ def test_batched_with_padding_equals_each_pair(rng: np.random.Generator) -> None
     for c, x in enumerate(cands):
         padded[c, : len(x)] = x
     for thr in (0.5, -1.0):  # a non-positive floor must still ignore the zero padding
-        batch = MutualNNMatcher(thr, "float32").match_batch(
+        batch = MutualNNMatcher(thr).match_batch(
             torch.from_numpy(q), torch.from_numpy(padded), torch.tensor(sizes)
         )
         assert len(batch) == len(sizes)
@@ -84,22 +84,17 @@ def test_batched_with_padding_equals_each_pair(rng: np.random.Generator) -> None
             assert np.all(batch[c].map_idx < max(sizes[c], 1))
 
 
-def test_half_precision_agrees_with_float32(pair: tuple[np.ndarray, np.ndarray]) -> None:
-    exact = _pairs(match_pair(*pair, 0.5, dtype="float32"))
-    for dtype in ("float16", "bfloat16"):
-        half = _pairs(match_pair(*pair, 0.5, dtype=dtype))
-        assert len(half & exact) >= 0.95 * len(exact)
-
-
 def test_empty_inputs() -> None:
-    m = MutualNNMatcher(0.8, "float32")
+    m = MutualNNMatcher(0.8)
     out = m.match_batch(torch.zeros((0, 64)), torch.zeros((2, 10, 64)), torch.tensor([10, 10]))
     assert [len(x) for x in out] == [0, 0]
     assert m.match_batch(torch.zeros((5, 64)), torch.zeros((0, 10, 64)), torch.tensor([])) == []
 
 
-def test_dtype_resolution() -> None:
-    assert resolve_match_dtype("float32") is torch.float32
-    assert resolve_match_dtype("auto") in (torch.float16, torch.float32)
-    with pytest.raises(ValueError, match="match dtype"):
-        resolve_match_dtype("int8")
+def test_exact_ties_keep_one_to_one() -> None:
+    # two identical query descriptors tie for every map keypoint: like argmax, only
+    # the first of them may be matched, and each map keypoint at most once
+    q = unit(np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
+    m = unit(np.array([[1.0, 0.05, 0.0], [0.0, 1.0, 0.05]]))
+    got = match_pair(q, m, 0.5)
+    assert _pairs(got) == brute_force_mnn(q, m, 0.5) == {(0, 0), (2, 1)}

@@ -1,0 +1,51 @@
+"""Thread pools of the numeric libraries, set once per process.
+
+torch (XFeat, the matcher) runs on its own OpenMP pool. numpy's OpenBLAS has a
+second, pthreads pool whose workers busy-wait for a while after every call; on a
+2-core machine, the small numpy products of a query (VLAD assignment, PCA) left
+those workers spinning through the next torch product and doubled the match stage
+(measured: 74 -> 130 ms at 27 candidates). The query path therefore runs BLAS on one
+thread; build steps with large products (k-means, PCA fit) keep the default.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+
+import torch
+from threadpoolctl import ThreadpoolController
+
+_lock = threading.Lock()
+_torch_threads: int | None = None
+_blas_limited = False
+
+
+def configure_torch_threads(n: int | None = None) -> int:
+    """Set torch's intra-op threads once per process (default: cores, at most 4).
+
+    A localisation request is small, so a handful of threads saturates it; more
+    threads than cores only adds contention between concurrent requests.
+    """
+    global _torch_threads
+    n = n or max(1, min(4, os.cpu_count() or 1))
+    with _lock:
+        if _torch_threads != n:
+            torch.set_num_threads(n)
+            with contextlib.suppress(RuntimeError):
+                torch.set_num_interop_threads(1)  # only allowed before any parallel work
+            _torch_threads = n
+    return n
+
+
+def limit_blas_threads() -> None:
+    """Run every loaded BLAS (numpy's, faiss's) on one thread from now on."""
+    global _blas_limited
+    with _lock:
+        if not _blas_limited:
+            import faiss  # noqa: F401  (load its BLAS so the limit reaches it too)
+            import numpy  # noqa: F401
+
+            ThreadpoolController().limit(limits=1, user_api="blas")
+            _blas_limited = True
