@@ -72,9 +72,10 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_build_map(args: argparse.Namespace) -> int:
-    from app.services.mapbuild import build_map
+    from app.services.mapbuild import IndexSettings, build_map
 
-    build_map(Path(args.bundle), preset=args.preset, progress=not args.quiet)
+    settings = IndexSettings(index_kind=args.index_kind)
+    build_map(Path(args.bundle), preset=args.preset, settings=settings, progress=not args.quiet)
     return 0
 
 
@@ -263,6 +264,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("bundle")
     s.add_argument(
         "--preset", default=None, help="feature preset (default: the bundle's or xfeat-1024)"
+    )
+    s.add_argument(
+        "--index-kind",
+        default="flat",
+        choices=("flat", "ivf", "hnsw", "auto"),  # app.domain.retrieval.faiss_index.INDEX_KINDS
+        help="per-traversal FAISS index: exact flat (default), ivf, hnsw, or auto (flat up to "
+        "4096 images per traversal, hnsw above: ~3 ms for 127k images in 9 traversals)",
     )
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_build_map)

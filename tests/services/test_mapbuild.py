@@ -134,6 +134,17 @@ def test_approximate_index_option(tmp_path: Path, xfeat) -> None:  # type: ignor
     assert load_vocabulary(bundle.vocabulary_dir).dim == 64 * 64
 
 
+def test_cli_index_kinds_are_the_index_module_kinds() -> None:
+    from app.cli import build_parser
+    from app.domain.retrieval.faiss_index import INDEX_KINDS
+
+    parser = build_parser()
+    for kind in INDEX_KINDS:
+        assert parser.parse_args(["build-map", "b", "--index-kind", kind]).index_kind == kind
+    with pytest.raises(SystemExit):
+        parser.parse_args(["build-map", "b", "--index-kind", "lsh"])
+
+
 def test_re_roling_a_traversal_relearns_the_vocabulary_only(tmp_path: Path, xfeat) -> None:  # type: ignore[no-untyped-def]
     from dataclasses import replace
 

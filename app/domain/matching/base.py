@@ -41,7 +41,7 @@ class PairMatches:
 
 
 class Matcher(Protocol):
-    """Match one query against C candidates in one batched computation.
+    """Match one query against C candidates in one call.
 
     ``query`` is (Nq, D); ``candidates`` (C, K, D) padded with zero rows, ``counts``
     (C,) the valid rows of each. Returns one :class:`PairMatches` per candidate.

@@ -6,11 +6,11 @@ Kinds:
     ``IndexFlatIP``: exact search, the default. Cost is linear in the traversal
     size: ~3 ms per 14k images of 512-d on 2 cores.
 ``ivf``
-    ``IndexIVFFlat`` with ``nlist ~ 4 sqrt(N)`` k-means cells, ``nprobe = nlist / 4``
+    ``IndexIVFFlat`` with ``nlist ~ 4 sqrt(N)`` k-means cells, ``nprobe = max(16, nlist / 4)``
     of them scanned per query. Approximate: recall against ``flat`` is measured in
     tests/domain/retrieval/test_faiss_index.py.
 ``hnsw``
-    ``IndexHNSWFlat`` graph (M = 32, efSearch = 128). Approximate, slower to build.
+    ``IndexHNSWFlat`` graph (M = 32, efSearch = 64). Approximate, slower to build.
 ``auto``
     ``flat`` up to ``AUTO_FLAT_MAX`` images, ``hnsw`` above (better recall per
     microsecond than IVF on our descriptors).
@@ -105,7 +105,7 @@ def build_index(
     nlist: int | None = None,
     nprobe: int | None = None,
     hnsw_m: int = 32,
-    ef_search: int = 128,
+    ef_search: int = 64,
     seed: int = 0,
 ) -> FaissTraversalIndex:
     """Index unit vectors (N, dim) for inner-product search.

@@ -45,9 +45,12 @@ def test_missing_results_are_minus_one(rng: np.random.Generator) -> None:
 
 # Stated recall@3 against IndexFlatIP: 20,000 128-d unit vectors around 2,000 modes,
 # 200 noisy queries, default parameters (IVF: nlist = 512, nprobe = 128; HNSW: M = 32,
-# efSearch = 128). Measured with seed 0: IVF 0.930, HNSW 0.987 (IVF reaches 0.987 at
-# nprobe = 256, HNSW 0.997 at efSearch = 256). Floors leave room for FAISS changes.
-STATED_RECALL = {"ivf": 0.90, "hnsw": 0.97}
+# efSearch = 64). Measured with seed 0: IVF 0.930, HNSW 0.970 (IVF reaches 0.987 at
+# nprobe = 256, HNSW 0.987 / 0.997 at efSearch = 128 / 256). Floors leave room for FAISS
+# changes. These clusters of ten near-duplicates are harder than a map: on the paper
+# crop's VLAD descriptors (6,300 images, 2,100 queries) both kinds return the exact
+# top-3 at their defaults (recall 1.000; HNSW 0.996 at efSearch = 32).
+STATED_RECALL = {"ivf": 0.90, "hnsw": 0.95}
 
 
 @pytest.mark.slow
