@@ -1,4 +1,5 @@
-# Two credloc replicas sharing one Redis session store and one read-only map volume.
+# Two credloc replicas sharing one Redis session store and one map volume (read-write:
+# admin rebuilds write new error-model versions into it, and both replicas follow CURRENT).
 # Build the map first (credloc simulate / import + build-map + build-error-models) into ./map.
 services:
   redis:

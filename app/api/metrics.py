@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Awaitable, Callable, Mapping
+from typing import Any
 
 from fastapi import FastAPI, Request, Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
@@ -63,6 +64,12 @@ class Metrics:
         self.localizations.labels(status).inc()
         if n_kpm is not None:
             self.n_kpm.observe(n_kpm)
+
+    def observe_located(self, located: Any) -> None:
+        """Stage timings, status and n_kpm of one localised image (any route)."""
+        self.observe_stages(located.timings_ms)
+        winner = located.result.winner
+        self.observe_localization(located.result.status, winner.n_kpm if winner else None)
 
     def render(self, live_sessions: int | None) -> Response:
         if live_sessions is not None:

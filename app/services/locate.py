@@ -135,8 +135,12 @@ def uncertainty_dict(u: Uncertainty | None) -> dict[str, Any] | None:
     return out
 
 
-def located_to_dict(loc: Located) -> dict[str, Any]:
-    """The /v1/localize reply: the CLI's fields plus uncertainty, condition, versions."""
+def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:
+    """The /v1/localize reply: the CLI's fields plus uncertainty, condition, versions.
+
+    ``uncertainty.covariance`` / ``bounds_m`` summarise the Gaussian model, or the GMM
+    when ``model == "gmm"`` (``uncertainty.model`` says which).
+    """
     out = result_to_dict(loc.result)
     out["timings_ms"] = loc.timings_ms
     out["error_model_version"] = loc.error_model_version
@@ -150,13 +154,9 @@ def located_to_dict(loc: Located) -> dict[str, Any]:
         "n_kpm_range": [g.bin_edges[0], _finite(g.bin_edges[1])],
     }
     out["uncertainty"] = {
+        "model": "gaussian",  # which model "covariance" and "bounds_m" come from
         "covariance": g.covariance.tolist(),
-        "bounds_m": {
-            str(c): None if g.bounds is None else _finite(float(b))
-            for c, b in zip(
-                g.levels.tolist(), g.bounds if g.bounds is not None else [], strict=False
-            )
-        },  # fmt: skip
+        "bounds_m": _bounds(g.levels, g.bounds),
         "insufficient_levels": [
             str(c) for c, s in zip(g.levels.tolist(), g.status, strict=True) if s == "insufficient"
         ],
@@ -169,6 +169,8 @@ def located_to_dict(loc: Located) -> dict[str, Any]:
         "gaussian_model": uncertainty_dict(g),
         "gmm_model": uncertainty_dict(m),
     }
+    if model == "gmm":
+        _use_gmm_summary(out["uncertainty"], m)
     if g.radius is not None:
         out["uncertainty"]["p_within_radius"] = {
             "radius_m": g.radius,
@@ -176,6 +178,22 @@ def located_to_dict(loc: Located) -> dict[str, Any]:
             "gmm": None if m is None else m.prob_within,
         }
     return out
+
+
+def _bounds(levels: np.ndarray, bounds: np.ndarray | None) -> dict[str, float | None]:
+    if bounds is None:
+        return {str(c): None for c in levels.tolist()}
+    return {str(c): _finite(float(b)) for c, b in zip(levels.tolist(), bounds, strict=True)}
+
+
+def _use_gmm_summary(unc: dict[str, Any], m: Uncertainty | None) -> None:
+    """Top-level ``covariance`` / ``bounds_m`` from the GMM: its second moment and the
+    c-quantiles of its error norm."""
+    if m is None:
+        return
+    unc["model"] = "gmm"
+    unc["covariance"] = m.covariance.tolist()
+    unc["bounds_m"] = _bounds(m.levels, m.radial_bounds)
 
 
 def _finite(x: float) -> float | None:

@@ -65,6 +65,19 @@ def test_model_choice_drops_the_other_model(client: TestClient, gardens_point_ma
     files = {"image": ("q.jpg", _image(gardens_point_map, "night_right", 10), "image/jpeg")}
     d = client.post("/v1/localize", files=files, data={"model": "gaussian"}).json()
     assert d["uncertainty"]["gmm"] is None and d["uncertainty"]["covariance"]
+    assert d["uncertainty"]["model"] == "gaussian"
+    both = client.post("/v1/localize", files=files).json()["uncertainty"]
+    g = client.post("/v1/localize", files=files, data={"model": "gmm"}).json()["uncertainty"]
+    # model=gmm: the top-level summary is the mixture's, not the Gaussian model's
+    assert g["model"] == "gmm" and g["gaussian_model"] is None and g["gmm"] == both["gmm"]
+    w = np.array([c["weight"] for c in g["gmm"]])
+    mu = np.array([c["mean"] for c in g["gmm"]])
+    cov = np.array([c["covariance"] for c in g["gmm"]])
+    second = np.einsum("k,kij->ij", w, cov + np.einsum("ki,kj->kij", mu, mu))
+    np.testing.assert_allclose(g["covariance"], second, rtol=1e-6, atol=1e-9)
+    bounds = [g["bounds_m"][c] for c in ("0.68", "0.95", "0.997")]
+    assert all(b is not None and b > 0 for b in bounds) and bounds == sorted(bounds)
+    assert g["bounds_m"] != both["bounds_m"]
 
 
 def test_noise_is_no_fix(client: TestClient, rng: np.random.Generator) -> None:

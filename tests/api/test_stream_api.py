@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -48,6 +49,13 @@ def test_stream_answers_every_frame_in_order(gardens_point_map: Path) -> None:
             r["timestamp"] == pytest.approx(t) for r, (t, _) in zip(replies, frames, strict=True)
         )
         assert c.get(f"/v1/sessions/{sid}").json()["n_frames"] == len(frames)
+        # streamed frames count in the localisation metrics like any other image
+        counted = sum(
+            float(line.rsplit(" ", 1)[1])
+            for line in c.get("/metrics").text.splitlines()
+            if line.startswith("credloc_localizations_total{")
+        )
+        assert counted == len(frames)
 
 
 def test_stream_reports_bad_frames_and_overflow(gardens_point_map: Path) -> None:
@@ -161,3 +169,28 @@ def test_replay_a_simulated_query_traversal(sim_tiny_map: Path) -> None:
     assert [r["seq"] for r in replies] == list(range(1, len(frames) + 1))
     assert [r["timestamp"] for r in replies] == pytest.approx([t for t, _ in frames])
     assert all(r["fix"]["status"] in ("ok", "no_fix") for r in replies)
+
+
+@pytest.mark.redis
+def test_readyz_follows_the_session_store(gardens_point_map: Path, tmp_path: Path) -> None:
+    # a replica whose Redis is gone must leave the load balancer, and come back with it
+    from tests.conftest import RedisServer
+
+    if not shutil.which("redis-server"):
+        pytest.skip("redis-server not installed (CI installs it)")
+    server = RedisServer(tmp_path)
+    server.start()
+    try:
+        with TestClient(create_app(Settings(map_dir=gardens_point_map,
+                                            session_store=server.url))) as c:  # fmt: skip
+            ok = c.get("/readyz")
+            assert ok.status_code == 200 and ok.json()["session_store"] == "ok"
+            server.stop()
+            down = c.get("/readyz")
+            assert down.status_code == 503
+            assert down.json()["session_store"] == "unavailable"
+            assert down.json()["error_models"] is not None  # the map is still loaded
+            server.start()
+            assert c.get("/readyz").status_code == 200
+    finally:
+        server.stop()

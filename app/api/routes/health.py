@@ -21,16 +21,19 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz")
 async def readyz(request: Request) -> Any:
-    """Readiness: the map and its error models are loaded."""
+    """Readiness: the map and its error models are loaded and the session store answers."""
     runtime = getattr(request.app.state, "runtime", None)
     if runtime is not None:
         runtime.maybe_follow_current()  # report the version this replica would serve now
     models = runtime.models if runtime is not None else None
-    ready = runtime is not None and models is not None
+    sessions = getattr(request.app.state, "sessions", None)
+    store_ok = sessions is not None and await run_in_threadpool(sessions.store.ping)
+    ready = runtime is not None and models is not None and store_ok
     body = {
         "status": "ready" if ready else "not_ready",
         "map": runtime is not None,
         "error_models": models.version if models is not None else None,
+        "session_store": "ok" if store_ok else "unavailable",
     }
     return JSONResponse(body, status_code=200 if ready else 503)
 

@@ -18,7 +18,7 @@ EXAMPLE = {
     "status": "ok", "reason": None, "traversal": "sunny_2", "image_id": "000412",
     "position": {"x": 412.3, "y": -87.1}, "heading": 1.571, "n_kpm": 187,
     "n_kpm_bin": {"index": 3, "n_kpm_range": [150, 240]},
-    "uncertainty": {"covariance": [[0.81, 0.05], [0.05, 0.22]],
+    "uncertainty": {"model": "gaussian", "covariance": [[0.81, 0.05], [0.05, 0.22]],
                     "bounds_m": {"0.68": 0.9, "0.95": 2.1, "0.997": 7.5},
                     "gmm": [{"weight": 0.9, "mean": [0.1, 0.0], "covariance": [[0.5, 0.0], [0.0, 0.2]]}]},
     "error_model_version": "v20261213T012200Z-3fa2c1",
@@ -52,12 +52,9 @@ async def localize(
     lv = parse_levels(levels, DEFAULT_LEVELS)
     runtime.maybe_follow_current()
     located = await run_in_threadpool(runtime.locate.locate, data, lv, radius, heading)
-    metrics = request.app.state.metrics
-    metrics.observe_stages(located.timings_ms)
-    metrics.observe_localization(
-        located.result.status, located.result.winner.n_kpm if located.result.winner else None
-    )
-    return shape_reply(located_to_dict(located), model, runtime.bundle.manifest.geodetic_origin)
+    request.app.state.metrics.observe_located(located)
+    origin = runtime.bundle.manifest.geodetic_origin
+    return shape_reply(located_to_dict(located, model), model, origin)
 
 
 def shape_reply(out: dict[str, Any], model: str, origin: dict[str, float] | None) -> dict[str, Any]:

@@ -160,9 +160,5 @@ async def post_frame(
         process_frame, sessions, runtime, session_id, data, timestamp, odo
     )
     located = out.pop("located")
-    metrics = request.app.state.metrics
-    metrics.observe_stages(located.timings_ms)
-    metrics.observe_localization(
-        located.result.status, located.result.winner.n_kpm if located.result.winner else None
-    )
+    request.app.state.metrics.observe_located(located)
     return out

@@ -90,7 +90,7 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
                     process_frame, sessions, runtime, session_id, data, t, odo
                 )
                 located = out.pop("located")
-                app.state.metrics.observe_stages(located.timings_ms)
+                app.state.metrics.observe_located(located)
                 await send({"type": "posterior", "seq": seq, **out})
             except Exception as exc:  # one bad frame must not end the stream
                 await send(_error_reply(seq, exc))

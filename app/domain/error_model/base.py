@@ -106,6 +106,9 @@ class Uncertainty:
         has an unbounded region (bound inf, threshold -inf)
     radius, prob_within : P(||delta|| <= radius) when a radius was asked for
     provenance : traversal, group, bin and sample counts
+    radial_bounds : (L,) the model's own c-quantiles of ||delta|| (GMM: from its fitted
+        mixture, for clients that want a radius; the calibrated region is the HDR), or
+        None (Gaussian: ``bounds`` are the radii)
     """
 
     kind: str
@@ -121,6 +124,7 @@ class Uncertainty:
     provenance: Provenance
     radius: float | None = None
     prob_within: float | None = None
+    radial_bounds: FloatArray | None = None
 
     @property
     def insufficient(self) -> bool:

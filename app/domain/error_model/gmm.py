@@ -276,6 +276,7 @@ class GmmErrorModel(ErrorModel):
             ),  # fmt: skip
             radius=radius,
             prob_within=prob,
+            radial_bounds=np.interp(self.levels[pos], cell.norm_probs, cell.norm_quantiles),
         )
 
     def to_dict(self) -> dict[str, Any]:
