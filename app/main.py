@@ -45,7 +45,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.runtime = runtime
         app.state.rebuilds = RebuildManager(
             lambda: cli_command(runtime.bundle.root),
-            lambda result: runtime.reload_error_models(result.get("version")),
+            lambda result: runtime.adopt_rebuild(result.get("version")),
         )
         try:
             yield

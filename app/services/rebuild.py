@@ -62,10 +62,16 @@ class JobBusy(Exception):
 
 
 class RebuildManager:
-    """One rebuild at a time per replica; jobs are remembered for the process lifetime."""
+    """One rebuild at a time per replica; jobs are remembered for the process lifetime.
+
+    ``on_success(result)`` adopts the new version and returns False when this replica
+    does not serve it (pinned to a version); the job's result says so in ``served_here``.
+    """
 
     def __init__(
-        self, command: Callable[[], Sequence[str]], on_success: Callable[[dict[str, Any]], None]
+        self,
+        command: Callable[[], Sequence[str]],
+        on_success: Callable[[dict[str, Any]], bool | None],
     ):
         self._command = command
         self._on_success = on_success
@@ -133,7 +139,7 @@ class RebuildManager:
             self._finish(job, error=f"rebuild failed ({why}); old models keep serving. {tail}")
             return
         try:
-            self._on_success(job.result)
+            job.result["served_here"] = self._on_success(job.result) is not False
         except Exception as exc:  # a version that does not load must not be served
             log.exception("rebuilt models failed to load")
             self._finish(job, error=f"new version did not load: {exc}; old models keep serving")

@@ -78,6 +78,19 @@ class MapRuntime:
             log.info("serving error models %s", models.version)
             return models
 
+    def adopt_rebuild(self, version: str | None) -> bool:
+        """Serve a version this replica just rebuilt, unless it is pinned to another.
+
+        Returns whether the version is now served here. A pinned replica
+        (``CREDLOC_ERROR_MODEL_VERSION``) keeps its version; CURRENT still names the new
+        one for unpinned replicas.
+        """
+        if self.pinned_version is not None:
+            log.info("rebuilt %s; staying on pinned %s", version, self.pinned_version)
+            return False
+        self.reload_error_models(version)
+        return True
+
     def maybe_follow_current(self) -> None:
         """Pick up a CURRENT changed by another replica's rebuild (throttled stat)."""
         now = time.monotonic()

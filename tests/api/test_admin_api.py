@@ -89,6 +89,7 @@ def test_rebuild_swaps_models_while_serving(client: TestClient, map_copy: Path) 
     assert served_during.status_code == 200 and served_during.json()["error_model_version"] == old
     job = _wait(client, job_id)
     assert job["state"] == "succeeded", job
+    assert job["result"]["served_here"] is True
     after = client.get("/v1/admin/error-models", headers=AUTH).json()
     new = after["current"]
     assert new != old and after["served"] == new
@@ -99,6 +100,21 @@ def test_rebuild_swaps_models_while_serving(client: TestClient, map_copy: Path) 
     assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
     r = client.post("/v1/localize", files={"image": ("q.jpg", img, "image/jpeg")})
     assert r.json()["error_model_version"] == new
+
+
+@pytest.mark.slow
+def test_a_pinned_replica_keeps_its_version_after_a_rebuild(map_copy: Path) -> None:
+    # runs after the swap test: map_copy holds two versions, CURRENT is the newer
+    store = ErrorModelStore(map_copy / "error_models")
+    new, old = store.current(), [v for v in store.versions() if v != store.current()][0]
+    settings = Settings(map_dir=map_copy, admin_token=TOKEN, error_model_version=old)
+    with TestClient(create_app(settings)) as pinned:
+        runtime = pinned.app.state.runtime
+        assert runtime.adopt_rebuild(new) is False
+        assert pinned.get("/readyz").json()["error_models"] == old
+    with TestClient(create_app(Settings(map_dir=map_copy, admin_token=TOKEN))) as free:
+        runtime = free.app.state.runtime
+        assert runtime.adopt_rebuild(new) is True and runtime.models.version == new
 
 
 @pytest.mark.slow
