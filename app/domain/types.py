@@ -188,6 +188,11 @@ class Measurement:
     zero) is what an SPF uses as ``R``; ``error_mixture`` (map frame, means may be
     non-zero) is what a GSF uses. ``source`` records provenance (error-model version,
     traversal, bin, n_kpm) for the filter's update record.
+
+    ``persistent_fraction`` rho in [0, 1) is the share of the error covariance that
+    persists from fix to fix (``app.domain.error_model.persistence``). A filter updates
+    with the white part (:meth:`white`) and carries ``rho * error.cov``
+    (:meth:`persistent_cov`) beside its state; 0 treats every fix as independent.
     """
 
     timestamp: float
@@ -195,6 +200,7 @@ class Measurement:
     error: Gaussian
     error_mixture: GaussianMixture | None = None
     source: dict[str, Any] = field(default_factory=dict)
+    persistent_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         p = _as_float(self.position, "position").reshape(-1)
@@ -206,7 +212,28 @@ class Measurement:
             raise ValueError("measurement error mixture must be 2-D")
         if not np.isfinite(self.timestamp):
             raise ValueError("timestamp must be finite")
+        rho = float(self.persistent_fraction)
+        if not 0.0 <= rho < 1.0:
+            raise ValueError(f"persistent_fraction must be in [0, 1), got {rho!r}")
         object.__setattr__(self, "position", p)
+        object.__setattr__(self, "persistent_fraction", rho)
+
+    def persistent_cov(self) -> FloatArray | None:
+        """rho * error.cov (map frame), or None when nothing persists."""
+        rho = self.persistent_fraction
+        return None if rho == 0.0 else rho * self.error.cov
+
+    def white(self) -> Measurement:
+        """The fix with only its white error: covariances scaled by 1 - rho, means kept."""
+        rho = self.persistent_fraction
+        if rho == 0.0:
+            return self
+        keep = 1.0 - rho
+        err = Gaussian(self.error.mean, keep * self.error.cov)
+        mix = self.error_mixture
+        if mix is not None:
+            mix = GaussianMixture(mix.weights, mix.means, keep * mix.covs)
+        return Measurement(self.timestamp, self.position, err, mix, self.source)
 
 
 def wrap_angle(a: npt.ArrayLike) -> Any:

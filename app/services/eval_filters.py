@@ -6,10 +6,14 @@ Held-out query traversals are localized against the remaining database traversal
 1. ``baseline+spf``: SPF with one constant covariance per condition, tuned on
    validation data (leave-one-out runs inside the database: the scale of the
    validation errors' covariance that minimises the validation d_err);
-2. ``gaussian+spf``: SPF with R from the Gaussian error model of each fix;
+2. ``gaussian+spf``: SPF with R from the Gaussian error model of each fix, its
+   persistent part carried beside the state (``Measurement.persistent_fraction``);
 3. ``baseline+gsf``: GSF with one constant 3-component mixture per condition, fitted
    to the validation errors;
-4. ``gmm+gsf``: GSF with the GMM error model of each fix.
+4. ``gmm+gsf``: GSF with the GMM error model of each fix, persistent part as in 2.
+
+``gaussian+spf:independent`` and ``gmm+gsf:independent`` are 2 and 4 with every fix
+treated as independent (the paper's filters).
 
 d_err is the mean distance between the posterior mean and the truth over the frames
 after the first fix; credibility at c is the fraction of those frames whose true
@@ -50,8 +54,12 @@ from app.storage.bundle import open_bundle
 log = logging.getLogger("credloc.eval_filters")
 LEVELS = (0.68, 0.95, 0.997)
 METHODS = ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf")
+# the model methods with every fix treated as independent (persistent_fraction 0): the
+# paper's filters, kept beside the defaults to show what the persistent error does
+INDEPENDENT = ("gaussian+spf:independent", "gmm+gsf:independent")
 SCALE_GRID = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
-NoiseFn = Callable[[int], tuple[Gaussian, GaussianMixture | None]]
+# frame index -> (error Gaussian, error mixture or None, persistent fraction)
+NoiseFn = Callable[[int], tuple[Gaussian, GaussianMixture | None, float]]
 
 
 @dataclass(frozen=True)
@@ -102,8 +110,8 @@ def run_filter(
     for i in range(n):
         t = float(run.timestamp[i])
         if run.ok[i]:
-            err, mix = noise(i)
-            m = Measurement(t, run.fix_xy[i], err, mix if gsf else None)
+            err, mix, rho = noise(i)
+            m = Measurement(t, run.fix_xy[i], err, mix if gsf else None, persistent_fraction=rho)
             if belief is None:
                 belief = flt.initialize(m, float(run.match_heading[i]))
             else:
@@ -154,14 +162,14 @@ def constant_noise(
 ) -> NoiseFn:
     """Constant ego-frame noise rotated by each fix's matched heading."""
 
-    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None]:
+    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None, float]:
         R = rotation(float(run.match_heading[i]))
         g = Gaussian(np.zeros(2), R @ cov_ego @ R.T)
         if mix_ego is None:
-            return g, None
+            return g, None, 0.0
         means = mix_ego.means @ R.T
         covs = np.einsum("ij,kjl,ml->kim", R, mix_ego.covs, R)
-        return g, GaussianMixture(mix_ego.weights, means, covs)
+        return g, GaussianMixture(mix_ego.weights, means, covs), 0.0
 
     return noise
 
@@ -192,13 +200,20 @@ def tune_constant_cov(
 
 
 def model_noise(
-    run: QueryRun, models: dict[str, Any], conditions: Sequence[str | None], kind: str
+    run: QueryRun,
+    models: dict[str, Any],
+    conditions: Sequence[str | None],
+    kind: str,
+    persistent: bool = True,
 ) -> NoiseFn:
-    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None]:
+    """Each fix's error from its matched traversal's model; ``persistent`` False drops
+    the persistent fraction (every fix independent, as in the paper)."""
+
+    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None, float]:
         model = models[str(run.match_traversal[i])]
         u = model.predict(int(run.n_kpm[i]), float(run.match_heading[i]), kind=kind,
                           group=model.group_for(conditions[i]))  # fmt: skip
-        return u.as_gaussian(), u.mixture
+        return u.as_gaussian(), u.mixture, u.persistent_fraction if persistent else 0.0
 
     return noise
 
@@ -236,6 +251,20 @@ def evaluate_filters(
             run_filter(run, model_noise(run, models, est, "gaussian"), spf_cfg, False, METHODS[1]),
             run_filter(run, constant_noise(run, cov_c, mix_c), spf_cfg, True, METHODS[2]),
             run_filter(run, model_noise(run, models, est, "gmm"), spf_cfg, True, METHODS[3]),
+            run_filter(
+                run,
+                model_noise(run, models, est, "gaussian", persistent=False),
+                spf_cfg,
+                False,
+                INDEPENDENT[0],
+            ),  # fmt: skip
+            run_filter(
+                run,
+                model_noise(run, models, est, "gmm", persistent=False),
+                spf_cfg,
+                True,
+                INDEPENDENT[1],
+            ),  # fmt: skip
         ]
         report[q] = {
             r.method: {

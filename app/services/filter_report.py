@@ -19,6 +19,8 @@ METHOD_NAMES = {
     "gaussian+spf": "Gaussian+SPF",
     "baseline+gsf": "Baseline+GSF",
     "gmm+gsf": "GMM+GSF",
+    "gaussian+spf:independent": "Gaussian+SPF, fixes independent (paper)",
+    "gmm+gsf:independent": "GMM+GSF, fixes independent (paper)",
 }
 
 
@@ -42,6 +44,8 @@ def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
         "|---|" + "---:|---|" * len(queries),
     ]
     for key, name in METHOD_NAMES.items():
+        if any(key not in report[q] for q in queries):
+            continue
         cells = []
         for q in queries:
             r = report[q][key]

@@ -49,7 +49,9 @@ class Located:
         mixture = self.gmm.mixture if self.gmm is not None else None
         source = {"traversal": w.traversal, "image_id": w.image_id, "n_kpm": w.n_kpm,
                   "bin": self.gaussian.bin_index, "error_model_version": self.error_model_version}  # fmt: skip
-        return Measurement(timestamp, w.pose.xy, self.gaussian.as_gaussian(), mixture, source)
+        rho = self.gaussian.persistent_fraction
+        return Measurement(timestamp, w.pose.xy, self.gaussian.as_gaussian(), mixture, source,
+                           persistent_fraction=rho)  # fmt: skip
 
 
 class LocateService:

@@ -227,7 +227,7 @@ def summarize(
     areas = credible_area(pos, CREDIBLE_LEVELS, n_samples=AREA_SAMPLES)
     components = None
     if isinstance(belief, GsfBelief):
-        m = belief.mixture
+        m = belief.reported_mixture()  # with the persistent fix error, like the summary
         components = [
             {"weight": float(w), "mean": mu.tolist(), "covariance": c.tolist()}
             for w, mu, c in zip(m.weights, m.means, m.covs, strict=True)

@@ -109,6 +109,8 @@ class Uncertainty:
     radial_bounds : (L,) the model's own c-quantiles of ||delta|| (GMM: from its fitted
         mixture, for clients that want a radius; the calibrated region is the HDR), or
         None (Gaussian: ``bounds`` are the radii)
+    persistent_fraction : share of the covariance that persists from fix to fix
+        (``persistence``); a filter carries that part instead of averaging it away
     """
 
     kind: str
@@ -125,6 +127,7 @@ class Uncertainty:
     radius: float | None = None
     prob_within: float | None = None
     radial_bounds: FloatArray | None = None
+    persistent_fraction: float = 0.0
 
     @property
     def insufficient(self) -> bool:

@@ -46,6 +46,7 @@ from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.gaussian import GaussianErrorModel, fit_gaussian_cells
 from app.domain.error_model.gmm import GmmErrorModel, fit_gmm_cells
 from app.domain.error_model.groups import group_labels
+from app.domain.error_model.persistence import persistent_fraction
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
 from app.domain.types import FloatArray
@@ -160,6 +161,7 @@ def fit_traversal(
         gmm_cells = {g: fit_gmm_cells(cs, levels, config.gmm) for g, cs in cells.items()}
         gmm = GmmErrorModel(key, binning, levels, gmm_cells)
     data = describe_records(records, key, config, binning)
+    data["persistence"] = persistent_fraction(records, key, fit_on=config.fit_on)
     return TraversalErrorModel(key, gaussian, gmm, config, data, fitted_at)
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from app.domain.error_model.base import (
@@ -68,6 +68,12 @@ class TraversalErrorModel:
         c = self.data.get("condition")
         return None if c is None else str(c)
 
+    @property
+    def persistence(self) -> float:
+        """Share of the error covariance that persists between fixes (0: none recorded)."""
+        p = self.data.get("persistence")
+        return float(p.get("fraction", 0.0)) if isinstance(p, Mapping) else 0.0
+
     def group_for(self, query_condition: str | None) -> str | None:
         """Group label for a query of (estimated) ``query_condition``; None -> pooled."""
         return group_of(self.config.grouping, self.condition, query_condition)
@@ -91,8 +97,10 @@ class TraversalErrorModel:
         radius: float | None = None,
         group: str | None = None,
     ) -> Uncertainty:
-        """The ``kind`` model's answer for one fix (see ``ErrorModel.predict``)."""
-        return self.model(kind).predict(n_kpm, heading, levels=levels, radius=radius, group=group)
+        """The ``kind`` model's answer for one fix (see ``ErrorModel.predict``), with the
+        traversal's ``persistent_fraction``."""
+        u = self.model(kind).predict(n_kpm, heading, levels=levels, radius=radius, group=group)
+        return replace(u, persistent_fraction=self.persistence)
 
     # ---------------------------------------------------------------- serialization
 

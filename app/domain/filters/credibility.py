@@ -36,11 +36,15 @@ def position_marginal_mixture(m: GaussianMixture) -> GaussianMixture:
 
 
 def belief_position(belief: Belief) -> PositionBelief:
-    """The 2-D position distribution of an SPF (Gaussian) or GSF (mixture) belief."""
+    """The 2-D position distribution of an SPF (Gaussian) or GSF (mixture) belief.
+
+    It includes the belief's persistent fix error (``bias_cov``): that is where the
+    vehicle may be, not only where the filter's state says the fixes point.
+    """
     if isinstance(belief, SpfBelief):
-        return position_marginal(belief.state)
+        return position_marginal(belief.summary())
     if isinstance(belief, GsfBelief):
-        return position_marginal_mixture(belief.mixture)
+        return position_marginal_mixture(belief.reported_mixture())
     raise TypeError(f"not a filter belief: {type(belief).__name__}")
 
 

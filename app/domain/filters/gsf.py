@@ -38,7 +38,7 @@ class GaussianSumFilter:
 
     def initialize(self, measurement: Measurement, heading: float) -> GsfBelief:
         """One mixand per error component (position z - mu_l, cov Sigma_l), then reduced."""
-        mix = error_mixture_of(measurement)
+        mix = error_mixture_of(measurement.white())
         moments = [
             self.spf.initial_moments(measurement.position - mix.means[i], mix.covs[i], heading)
             for i in range(mix.n_components)
@@ -46,7 +46,8 @@ class GaussianSumFilter:
         means = np.stack([x for x, _ in moments])
         covs = np.stack([P for _, P in moments])
         w, x, P = self._condense(mix.weights, means, covs)
-        return GsfBelief(GaussianMixture(w, x, P), measurement.timestamp)
+        return GsfBelief(GaussianMixture(w, x, P), measurement.timestamp,
+                         measurement.persistent_cov())  # fmt: skip
 
     def predict(self, belief: GsfBelief, timestamp: float) -> GsfBelief:
         """Every mixand predicted to ``timestamp``; the weights are unchanged."""
@@ -59,21 +60,24 @@ class GaussianSumFilter:
         ]
         means = np.stack([x for x, _ in moments])
         covs = np.stack([P for _, P in moments])
-        return GsfBelief(GaussianMixture(m.weights, means, covs), timestamp)
+        return belief.with_mixture(GaussianMixture(m.weights, means, covs), timestamp)
 
     def update(self, belief: GsfBelief, measurement: Measurement) -> Update:
         """Predict to the fix's time, then the (mixand x error component) update."""
         prior = self.predict(belief, measurement.timestamp)
-        mix = error_mixture_of(measurement)
+        mix = error_mixture_of(measurement.white())
         zs = measurement.position[None, :] - mix.means
-        return self._update_bank(prior, zs, mix.covs, mix.weights, position_of, measurement.source)
+        return self._update_bank(prior, zs, mix.covs, mix.weights, position_of,
+                                 measurement.source, measurement.persistent_cov())  # fmt: skip
 
     def update_odometry(self, belief: GsfBelief, odometry: Odometry) -> Update:
         """Predict to the reading's time, then correct every mixand with speed / yaw rate."""
         prior = self.predict(belief, odometry.timestamp)
         hx = select_states(odometry.indices)
         zs, Rs = odometry.z()[None], odometry.R()[None]
-        return self._update_bank(prior, zs, Rs, np.ones(1), hx, {"kind": "odometry"})
+        return self._update_bank(
+            prior, zs, Rs, np.ones(1), hx, {"kind": "odometry"}, prior.bias_cov
+        )
 
     def _update_bank(
         self,
@@ -83,6 +87,7 @@ class GaussianSumFilter:
         gammas: FloatArray,
         hx: MeasurementFn,
         source: dict[str, Any],
+        bias_cov: FloatArray | None,
     ) -> Update:
         m = prior.mixture
         pairs = [self.spf.correct(m.means[j], m.covs[j], zs, Rs, hx) for j in range(m.n_components)]
@@ -100,7 +105,7 @@ class GaussianSumFilter:
         posterior = prior
         if not rejected:
             w, x, P = self._condense(np.exp(log_w - log_evidence), means, covs)
-            posterior = GsfBelief(GaussianMixture(w, x, P), prior.timestamp)
+            posterior = GsfBelief(GaussianMixture(w, x, P), prior.timestamp, bias_cov)
         return Update(
             posterior=posterior,
             prior=prior,

@@ -169,9 +169,10 @@ class SigmaPointFilter:
 
     def initialize(self, measurement: Measurement, heading: float) -> SpfBelief:
         """Belief from a first fix and the heading of its matched map image."""
-        z = measurement.position - measurement.error.mean
-        x, P = self.initial_moments(z, measurement.error.cov, heading)
-        return SpfBelief(Gaussian(x, P), measurement.timestamp)
+        white = measurement.white()
+        z = white.position - white.error.mean
+        x, P = self.initial_moments(z, white.error.cov, heading)
+        return SpfBelief(Gaussian(x, P), measurement.timestamp, measurement.persistent_cov())
 
     def predict(self, belief: SpfBelief, timestamp: float) -> SpfBelief:
         """Belief at ``timestamp`` >= belief.timestamp (equal: unchanged)."""
@@ -179,14 +180,16 @@ class SigmaPointFilter:
         if dt == 0.0:
             return belief
         x, P = self.predict_moments(belief.state.mean, belief.state.cov, dt)
-        return SpfBelief(Gaussian(x, P), timestamp)
+        return belief.with_state(Gaussian(x, P), timestamp)
 
     def update(self, belief: SpfBelief, measurement: Measurement) -> Update:
-        """Predict to the fix's time, then correct with z = position - error.mean, R = error.cov."""
+        """Predict to the fix's time, then correct with z = position - error.mean and R the
+        white part of error.cov; the persistent part becomes the posterior's bias_cov."""
         prior = self.predict(belief, measurement.timestamp)
-        z = measurement.position - measurement.error.mean
-        c = self.correct(prior.state.mean, prior.state.cov, z[None], measurement.error.cov[None])
-        return self._record(prior, c, measurement.source)
+        white = measurement.white()
+        z = white.position - white.error.mean
+        c = self.correct(prior.state.mean, prior.state.cov, z[None], white.error.cov[None])
+        return self._record(prior, c, measurement.source, measurement.persistent_cov())
 
     def update_odometry(self, belief: SpfBelief, odometry: Odometry) -> Update:
         """Predict to the reading's time, then correct with measured speed / yaw rate."""
@@ -195,16 +198,20 @@ class SigmaPointFilter:
         c = self.correct(
             prior.state.mean, prior.state.cov, odometry.z()[None], odometry.R()[None], hx
         )
-        return self._record(prior, c, {"kind": "odometry"})
+        return self._record(prior, c, {"kind": "odometry"}, prior.bias_cov)
 
-    def _record(self, prior: SpfBelief, c: Correction, source: dict[str, Any]) -> Update:
+    def _record(
+        self, prior: SpfBelief, c: Correction, source: dict[str, Any], bias_cov: FloatArray | None
+    ) -> Update:
         nis = float(c.nis[0])
         cfg = self.config
         threshold, passed, rejected = gate(
             nis, c.innovations.shape[1], cfg.gate_level, cfg.reject_outliers
         )
         posterior = (
-            prior if rejected else SpfBelief(Gaussian(c.means[0], c.covs[0]), prior.timestamp)
+            prior
+            if rejected
+            else SpfBelief(Gaussian(c.means[0], c.covs[0]), prior.timestamp, bias_cov)
         )
         return Update(
             posterior=posterior,

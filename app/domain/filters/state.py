@@ -1,6 +1,10 @@
 """Immutable filter beliefs, the update record, and their exact JSON-compatible form.
 
 A belief is the filter's whole state at one timestamp; every step returns a new one.
+``bias_cov`` (2 x 2, map frame, optional) is the persistent part of the last fix's
+error (``app.domain.error_model.persistence``): the filter cannot average it away, so
+it is carried beside the state and added to the reported position (``summary``,
+``position``), never to the state the filter propagates.
 ``to_dict`` writes arrays with ``tolist()`` (Python's float repr round-trips), so
 ``from_dict(json.loads(json.dumps(b.to_dict())))`` gives bit-identical arrays.
 """
@@ -31,23 +35,32 @@ class SpfBelief:
 
     state: Gaussian
     timestamp: float
+    bias_cov: FloatArray | None = None
 
     def __post_init__(self) -> None:
         if self.state.dim != STATE_DIM:
             raise ValueError(f"SPF state must be {STATE_DIM}-D, got {self.state.dim}")
         object.__setattr__(self, "timestamp", float(self.timestamp))
+        object.__setattr__(self, "bias_cov", _bias(self.bias_cov))
 
     def summary(self) -> Gaussian:
-        return self.state
+        """The state with the persistent fix error added to its position block."""
+        return _with_bias(self.state, self.bias_cov)
+
+    def with_state(self, state: Gaussian, timestamp: float | None = None) -> SpfBelief:
+        """A new state (same bias), at ``timestamp`` or this belief's time."""
+        t = self.timestamp if timestamp is None else timestamp
+        return SpfBelief(state, t, self.bias_cov)
 
     def to_dict(self) -> dict[str, Any]:
-        return {**_header("spf_belief"), "timestamp": self.timestamp, "state": self.state.to_dict()}
+        return {**_header("spf_belief"), "timestamp": self.timestamp, "state": self.state.to_dict(),
+                **_bias_dict(self.bias_cov)}  # fmt: skip
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SpfBelief:
         _check_header(d, "spf_belief")
         try:
-            return cls(Gaussian.from_dict(d["state"]), _timestamp(d))
+            return cls(Gaussian.from_dict(d["state"]), _timestamp(d), _bias_of(d))
         except (KeyError, TypeError, ValueError) as e:
             raise FilterStateError(f"broken spf_belief: {e!r}") from e
 
@@ -58,23 +71,38 @@ class GsfBelief:
 
     mixture: GaussianMixture
     timestamp: float
+    bias_cov: FloatArray | None = None
 
     def __post_init__(self) -> None:
         if self.mixture.dim != STATE_DIM:
             raise ValueError(f"GSF mixands must be {STATE_DIM}-D, got {self.mixture.dim}")
         object.__setattr__(self, "timestamp", float(self.timestamp))
+        object.__setattr__(self, "bias_cov", _bias(self.bias_cov))
 
     def summary(self) -> Gaussian:
-        """The moment-matched Gaussian, with the circular mean for the heading."""
+        """The moment-matched Gaussian (circular heading mean), plus the persistent error."""
         m = self.mixture
         mean, cov = moment_match(m.weights, m.means, m.covs, state_residual, state_mean)
-        return Gaussian(mean, cov)
+        return _with_bias(Gaussian(mean, cov), self.bias_cov)
+
+    def reported_mixture(self) -> GaussianMixture:
+        """The mixture with the persistent fix error added to every mixand's position."""
+        if self.bias_cov is None:
+            return self.mixture
+        covs = self.mixture.covs.copy()
+        covs[:, :2, :2] += self.bias_cov
+        return GaussianMixture(self.mixture.weights, self.mixture.means, covs)
+
+    def with_mixture(self, mixture: GaussianMixture, timestamp: float | None = None) -> GsfBelief:
+        t = self.timestamp if timestamp is None else timestamp
+        return GsfBelief(mixture, t, self.bias_cov)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             **_header("gsf_belief"),
             "timestamp": self.timestamp,
             "mixture": self.mixture.to_dict(),
+            **_bias_dict(self.bias_cov),
         }
 
     @classmethod
@@ -85,7 +113,7 @@ class GsfBelief:
             mixture = GaussianMixture(
                 np.asarray(m["weights"]), np.asarray(m["means"]), np.asarray(m["covs"])
             )
-            return cls(mixture, _timestamp(d))
+            return cls(mixture, _timestamp(d), _bias_of(d))
         except (KeyError, TypeError, ValueError) as e:
             raise FilterStateError(f"broken gsf_belief: {e!r}") from e
 
@@ -167,6 +195,31 @@ def _check_header(d: Any, kind: str) -> None:
         )
     if d.get("kind") != kind:
         raise FilterStateError(f"expected kind {kind!r}, got {d.get('kind')!r}")
+
+
+def _bias(b: Any) -> FloatArray | None:
+    if b is None:
+        return None
+    a = np.array(b, dtype=np.float64)
+    if a.shape != (2, 2) or not np.all(np.isfinite(a)) or np.linalg.eigvalsh(a).min() < 0:
+        raise ValueError(f"bias_cov must be a finite PSD 2 x 2 matrix, got {a.tolist()!r}")
+    return a
+
+
+def _bias_dict(b: FloatArray | None) -> dict[str, Any]:
+    return {} if b is None else {"bias_cov": b.tolist()}
+
+
+def _bias_of(d: dict[str, Any]) -> FloatArray | None:
+    return _bias(d.get("bias_cov"))
+
+
+def _with_bias(g: Gaussian, b: FloatArray | None) -> Gaussian:
+    if b is None:
+        return g
+    cov = g.cov.copy()
+    cov[:2, :2] += b
+    return Gaussian(g.mean, cov)
 
 
 def _timestamp(d: dict[str, Any]) -> float:

@@ -1,0 +1,82 @@
+"""How much of a traversal's fix error persists from one fix to the next.
+
+A fix's error is not fresh noise every frame. Against one map traversal it is mostly
+an offset that stays for many frames: the lateral distance between the two lanes
+driven, the two traversals' map misalignment, a stretch of wrong places. A filter
+that treats every fix as independent averages that offset down as if it were noise,
+and its posterior ends up tight around a biased mean (overconfident).
+
+``persistent_fraction`` measures the offset's share of the error variance from the
+cross-validation records themselves: the autocorrelation of the error vectors of
+consecutive fixes won by the same traversal, averaged over a few lags,
+
+    rho = mean_k  sum_t <e_t - mu, e_{t+k} - mu>  /  sum_t (|e_t - mu|^2 + |e_{t+k} - mu|^2) / 2
+
+with mu the traversal's mean error. The filters then split each fix's covariance
+into a persistent part rho * R, carried beside the state and added to the reported
+position covariance, and a white part (1 - rho) * R, used in the update (a
+"consider" treatment of a bias that cannot be estimated from position fixes alone).
+
+Records must keep each query traversal's rows in frame order (the cross-validation
+collectors do, no-fix rows included), so that consecutive rows are consecutive
+frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from app.domain.error_model.records import ErrorRecords
+
+DEFAULT_LAGS = (1, 2, 5, 10)
+MAX_FRACTION = 0.95  # a filter must keep some white noise to update at all
+MIN_PAIRS = 50
+
+
+def persistent_fraction(
+    records: ErrorRecords,
+    traversal: str,
+    lags: Sequence[int] = DEFAULT_LAGS,
+    min_pairs: int = MIN_PAIRS,
+    fit_on: str = "db",
+) -> dict[str, Any]:
+    """Persistent share of ``traversal``'s fix-error variance (see module docstring).
+
+    ``fit_on`` "db": the fixes ``traversal`` won as the map; "query": the fixes of
+    ``traversal`` as the query (the paper's literal reading). Returns
+    ``{"fraction", "per_lag", "n_pairs", "lags", "status"}``; the fraction is 0 when
+    fewer than ``min_pairs`` lag pairs exist (``"status": "insufficient"``).
+    """
+    own = records.db_traversal if fit_on == "db" else records.query_traversal
+    ok = (own == traversal) & (records.status == "ok")
+    out: dict[str, Any] = {"lags": [int(k) for k in lags], "per_lag": {}, "n_pairs": 0}
+    if not ok.any():
+        return out | {"fraction": 0.0, "status": "insufficient"}
+    mu = records.err_ego[ok].mean(axis=0)
+    n_total = 0
+    values = []
+    for k in lags:
+        num = den = 0.0
+        n_k = 0
+        for q in np.unique(records.query_traversal[ok]):
+            rows = np.flatnonzero(records.query_traversal == q)  # frame order
+            won = ok[rows]
+            both = won[:-k] & won[k:] if k < len(rows) else np.zeros(0, bool)
+            if not both.any():
+                continue
+            a = records.err_ego[rows[:-k][both]] - mu
+            b = records.err_ego[rows[k:][both]] - mu
+            num += float(np.einsum("ij,ij->", a, b))
+            den += 0.5 * float(np.einsum("ij,ij->", a, a) + np.einsum("ij,ij->", b, b))
+            n_k += int(both.sum())
+        if n_k and den > 0:
+            out["per_lag"][str(k)] = num / den
+            values.append(num / den)
+        n_total += n_k
+    out["n_pairs"] = n_total
+    if n_total < min_pairs or not values:
+        return out | {"fraction": 0.0, "status": "insufficient"}
+    return out | {"fraction": float(np.clip(np.mean(values), 0.0, MAX_FRACTION)), "status": "ok"}
