@@ -90,6 +90,13 @@ class FixIn(BaseModel):
         None, allow_inf_nan=False, description="rad, used to start the filter"
     )
     odometry: OdometryIn | None = None
+    persistent_fraction: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="share of the error covariance that persists from fix to fix (the filter "
+        "carries it beside the state instead of averaging it away); 0: independent fixes",
+    )
 
     _cov = field_validator("covariance")(lambda v: v if v is None else _check_cov(v))
 

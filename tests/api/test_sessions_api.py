@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -75,6 +76,7 @@ def test_fix_with_mixture_only(client: TestClient) -> None:
             },
             "sum to 1",
         ),
+        (_fix(0.0, 0.0, persistent_fraction=1.0), "persistent_fraction"),
     ],
     ids=[
         "no-uncertainty",
@@ -84,6 +86,7 @@ def test_fix_with_mixture_only(client: TestClient) -> None:
         "timestamp-type",
         "unknown-field",
         "gmm-weights",
+        "persistent-fraction",
     ],
 )
 def test_invalid_fix_is_422_and_changes_nothing(
@@ -95,6 +98,22 @@ def test_invalid_fix_is_422_and_changes_nothing(
     err = r.json()["error"]
     assert err["code"] == "invalid_parameters" and where in str(err["detail"])
     assert client.get(f"/v1/sessions/{sid}").json()["revision"] == 0
+
+
+def test_a_persistent_fix_error_widens_the_reported_posterior(client: TestClient) -> None:
+    # same fixes, once as independent and once as 75 % persistent: the filter cannot
+    # average a persistent offset away, so the reported position stays wider
+    areas = {}
+    for rho in (0.0, 0.75):
+        sid = client.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+        for k in range(8):
+            r = client.post(f"/v1/sessions/{sid}/fixes",
+                            json=_fix(k * 0.5, 2.0 * k, persistent_fraction=rho))  # fmt: skip
+            assert r.status_code == 200, r.text
+        post = r.json()["posterior"]
+        areas[rho] = post["credible_area_m2"]["0.95"]
+        assert np.linalg.eigvalsh(np.array(post["position_covariance"])).min() > 0
+    assert areas[0.75] > 1.5 * areas[0.0]
 
 
 def test_older_frame_is_409(client: TestClient) -> None:

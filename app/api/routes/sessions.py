@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Annotated, Any
 
 import numpy as np
@@ -53,6 +54,7 @@ def measurement_of(fix: FixIn) -> Measurement:
         error,
         mixture,
         source={"kind": "client"},
+        persistent_fraction=fix.persistent_fraction,
     )
 
 
@@ -101,11 +103,11 @@ def frame_measurement(
         return None
     kind = model or ("gmm" if record_filter == "gsf" else "gaussian")
     if kind == "gaussian":
-        return Measurement(m.timestamp, m.position, m.error, None, m.source)
+        return replace(m, error_mixture=None)
     if m.error_mixture is None:
         return m
     error = m.error if record_filter == "gsf" else m.error_mixture.moment_matched()
-    return Measurement(m.timestamp, m.position, error, m.error_mixture, m.source)
+    return replace(m, error=error)
 
 
 def process_frame(

@@ -27,7 +27,7 @@ def biased_runs(rng, filt, config: SpfConfig, rho: float, rho_told: float, runs:
         truth, heading = initial_truth(rng, config)
         bias = sample_psd(rng, rho * R)
 
-        def fix(t: float, xy: np.ndarray) -> Measurement:
+        def fix(t: float, xy: np.ndarray, bias: np.ndarray = bias) -> Measurement:
             err = bias + sample_psd(rng, (1 - rho) * R)
             mix = GaussianMixture.single(Gaussian(np.zeros(2), R))
             return Measurement(t, xy + err, Gaussian(np.zeros(2), R), mix,
