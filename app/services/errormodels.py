@@ -35,8 +35,10 @@ from app.services.crossval import (
     Progress,
     collect_pair_records,
     collect_winner_records,
+    pair_run,
     query_run,
     records_key,
+    winner_run,
 )
 from app.services.localization import Localizer, LocalizerConfig
 from app.storage.atomic import atomic_write_json
@@ -179,10 +181,20 @@ class Workspace:
         classifier: ConditionClassifier | None,
         corrupt: Any = None,
         stride: int = 1,
+        from_pairs: bool = False,
     ) -> ErrorRecords:
-        run = query_run(
-            self.localizer, self.cache_dir, query, database, corrupt, self.workers, stride
-        )
+        """``query`` localized against ``database``; ``from_pairs`` builds that run from
+        the (cached) pair runs of ``query`` against each database traversal instead of
+        matching again (``crossval.winner_run``), as the winner records are built."""
+        if from_pairs and corrupt is None:
+            run = winner_run([
+                pair_run(self.localizer, self.cache_dir, query, m, self.workers, stride)
+                for m in database
+            ])  # fmt: skip
+        else:
+            run = query_run(
+                self.localizer, self.cache_dir, query, database, corrupt, self.workers, stride
+            )
         est = None
         if classifier is not None:
             stats = condition_statistics(self.bundle, query, self.cache_dir)
@@ -254,14 +266,16 @@ def evaluate_heldout(
     config: ErrorModelConfig,
     progress: Progress | None = None,
     query_stride: int = 1,
+    from_pairs: bool = False,
 ) -> dict[str, Any]:
-    """Fit on ``database`` alone, score each query traversal localized against it."""
+    """Fit on ``database`` alone, score each query traversal localized against it
+    (``from_pairs``: the query's run built from its cached pair runs)."""
     fit_records = ws.pair_records(database, progress, config.records)
     models = fit_models(fit_records, config, database, fitted_at=_now())
     clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
     out: dict[str, Any] = {}
     for q in queries:
-        recs = ws.heldout_records(q, database, clf, stride=query_stride)
+        recs = ws.heldout_records(q, database, clf, stride=query_stride, from_pairs=from_pairs)
         out[q] = {
             "n": int(recs.ok.sum()),
             "no_fix_rate": float(recs.no_fix_rate),
@@ -394,11 +408,18 @@ def build_error_models(
 
 
 def _self_check(ws: Workspace, database: Sequence[str], config: ErrorModelConfig) -> dict[str, Any]:
-    """Leave one database traversal out at a time: the version's calibration summary."""
+    """Leave one database traversal out at a time: the version's calibration summary.
+
+    The held-out traversal's fixes come from its pair runs against the rest, already
+    computed for the fit (no matching again; the winner among per-traversal runs, as
+    in the winner records).
+    """
     out: dict[str, Any] = {}
     for held in database:
         rest = [t for t in database if t != held]
-        out.update(evaluate_heldout(ws, [held], rest, config, query_stride=ws.stride))
+        out.update(
+            evaluate_heldout(ws, [held], rest, config, query_stride=ws.stride, from_pairs=True)
+        )
     return out
 
 
