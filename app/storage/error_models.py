@@ -10,6 +10,8 @@
         condition.json             query-condition classifier (optional)
         reliability.png            reliability diagram (optional)
       .staging-<version>/          a version being written (ignored by readers)
+      <version>/PENDING            a committed folder not yet validated (ignored by
+                                   readers; removed by the next writer if left behind)
 
 A version is written into a staging folder, renamed into place (atomic on one file
 system), validated by the caller, and only then named in ``CURRENT`` (atomic
@@ -34,6 +36,7 @@ from app.storage.atomic import atomic_write_json, atomic_write_text
 
 CURRENT = "CURRENT"
 STAGING_PREFIX = ".staging-"
+PENDING = "PENDING"
 LOCK = ".rebuild.lock"
 
 
@@ -61,7 +64,10 @@ class ErrorModelStore:
         return sorted(
             p.name
             for p in self.root.iterdir()
-            if p.is_dir() and p.name.startswith("v") and (p / "meta.json").is_file()
+            if p.is_dir()
+            and p.name.startswith("v")
+            and (p / "meta.json").is_file()
+            and not (p / PENDING).exists()
         )
 
     def current(self) -> str | None:
@@ -77,7 +83,7 @@ class ErrorModelStore:
 
     def path(self, version: str) -> Path:
         p = self.root / version
-        if not (p / "meta.json").is_file():
+        if not (p / "meta.json").is_file():  # a PENDING version is readable: validation reads it
             raise ErrorModelStoreError(f"{p}: no such error-model version (have {self.versions()})")
         return p
 
@@ -113,6 +119,7 @@ class ErrorModelStore:
         removed and ``CURRENT`` is left untouched.
         """
         atomic_write_json(staging / "meta.json", meta)
+        (staging / PENDING).write_text("not validated yet\n", encoding="utf-8")
         final = self.root / version
         staging.rename(final)
         try:
@@ -121,6 +128,7 @@ class ErrorModelStore:
         except BaseException:
             shutil.rmtree(final, ignore_errors=True)
             raise
+        (final / PENDING).unlink()  # validated: now a version readers see
         if make_current:
             self.set_current(version)
         return final
@@ -159,10 +167,14 @@ class ErrorModelStore:
             os.close(fd)
 
     def clean_staging(self) -> list[str]:
-        """Remove staging folders left by killed writers (call under writer_lock)."""
+        """Remove staging and unvalidated folders left by killed writers (under writer_lock)."""
         if not self.root.is_dir():
             return []
-        gone = [p for p in self.root.iterdir() if p.is_dir() and p.name.startswith(STAGING_PREFIX)]
+        gone = [
+            p
+            for p in self.root.iterdir()
+            if p.is_dir() and (p.name.startswith(STAGING_PREFIX) or (p / PENDING).exists())
+        ]
         for p in gone:
             shutil.rmtree(p, ignore_errors=True)
         return [p.name for p in gone]

@@ -68,3 +68,36 @@ def test_writer_lock_is_exclusive_across_processes(tmp_path: Path) -> None:
             with ErrorModelStore(root).writer_lock():
                 pass
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_a_writer_killed_before_validation_leaves_no_listed_version(tmp_path: Path) -> None:
+    # a real writer process killed between the folder rename and the end of validation:
+    # the folder is there with its PENDING marker; nobody lists or serves it, and the
+    # next writer removes it
+    store = ErrorModelStore(tmp_path / "em")
+    v1 = _stage_and_commit(store, "{}")
+    child = (
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from app.storage.error_models import ErrorModelStore\n"
+        "store = ErrorModelStore(Path(sys.argv[1]))\n"
+        "version, staging = store.stage()\n"
+        "(staging / 'a.json').write_text('{}')\n"
+        "def validate(path):\n"
+        "    print(path.name, flush=True)\n"
+        "    time.sleep(60)\n"
+        "store.commit(version, staging, {}, validate=validate)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", child, str(tmp_path / "em")],
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    assert proc.stdout is not None
+    version = proc.stdout.readline().strip()  # the child is inside validation now
+    proc.kill()
+    proc.wait(10)
+    assert (tmp_path / "em" / version / "PENDING").exists()
+    assert store.versions() == [v1] and store.current() == v1
+    with store.writer_lock():
+        assert version in store.clean_staging()
+    assert store.versions() == [v1] and not (tmp_path / "em" / version).exists()
+    v3 = _stage_and_commit(store, "{}")
+    assert not (tmp_path / "em" / v3 / "PENDING").exists() and store.versions() == [v1, v3]
