@@ -100,4 +100,5 @@ def test_a_writer_killed_before_validation_leaves_no_listed_version(tmp_path: Pa
         assert version in store.clean_staging()
     assert store.versions() == [v1] and not (tmp_path / "em" / version).exists()
     v3 = _stage_and_commit(store, "{}")
-    assert not (tmp_path / "em" / v3 / "PENDING").exists() and store.versions() == [v1, v3]
+    assert not (tmp_path / "em" / v3 / "PENDING").exists()
+    assert store.versions() == sorted([v1, v3])  # same-second names sort by their suffix
