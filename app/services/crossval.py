@@ -228,21 +228,31 @@ def _pair_runs(
     return runs
 
 
-def _conditions(bundle: MapBundle) -> dict[str, str]:
+def traversal_conditions(bundle: MapBundle) -> dict[str, str]:
+    """Every traversal's condition label, as records carry it."""
     return {t: bundle.info(t).condition for t in bundle.traversal_names()}
 
 
-def collect_pair_records(
+def collect_records(
     localizer: Localizer,
     traversals: Sequence[str],
     cache_dir: Path,
+    source: str = "pairs",
     progress: Progress | None = None,
     workers: int = 2,
     stride: int = 1,
 ) -> ErrorRecords:
-    """Records of every ordered pair (q, m), q != m, of ``traversals``."""
+    """Cross-validation records among ``traversals`` from the (cached) pair runs.
+
+    ``source`` "pairs": every ordered pair (q, m), q != m; "winners": per query
+    traversal q, each frame's winner among its pair runs against all the others.
+    """
     runs = _pair_runs(localizer, traversals, cache_dir, progress, workers, stride)
-    conditions = _conditions(localizer.bundle)
+    conditions = traversal_conditions(localizer.bundle)
+    if source == "winners":
+        return ErrorRecords.concat(
+            [winner_run(r).to_records(conditions) for r in runs.values() if r]
+        )
     return ErrorRecords.concat([r.to_records(conditions) for rs in runs.values() for r in rs])
 
 
@@ -270,20 +280,6 @@ def winner_run(runs: Sequence[QueryRun]) -> QueryRun:
         first.timestamp, first.true_xy, first.true_heading, take("status"), take("fix_xy"),
         take("match_traversal"), take("match_heading"), take("n_kpm"), first.corrupted,
     )  # fmt: skip
-
-
-def collect_winner_records(
-    localizer: Localizer,
-    traversals: Sequence[str],
-    cache_dir: Path,
-    progress: Progress | None = None,
-    workers: int = 2,
-    stride: int = 1,
-) -> ErrorRecords:
-    """Per query traversal q, the winners of its pair runs against every other traversal."""
-    runs = _pair_runs(localizer, traversals, cache_dir, progress, workers, stride)
-    conditions = _conditions(localizer.bundle)
-    return ErrorRecords.concat([winner_run(r).to_records(conditions) for r in runs.values() if r])
 
 
 def database_signature(database: Sequence[str]) -> str:

@@ -33,11 +33,11 @@ from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
 from app.services.crossval import (
     Progress,
-    collect_pair_records,
-    collect_winner_records,
+    collect_records,
     pair_run,
     query_run,
     records_key,
+    traversal_conditions,
     winner_run,
 )
 from app.services.localization import Localizer, LocalizerConfig
@@ -163,15 +163,14 @@ class Workspace:
 
     @property
     def conditions(self) -> dict[str, str]:
-        return {t: self.bundle.info(t).condition for t in self.bundle.traversal_names()}
+        return traversal_conditions(self.bundle)
 
     def pair_records(
         self, traversals: Sequence[str], progress: Progress | None = None, source: str = "pairs"
     ) -> ErrorRecords:
         """Cross-validation records among ``traversals``: every pair, or each frame's winner."""
-        collect = collect_winner_records if source == "winners" else collect_pair_records
-        return collect(
-            self.localizer, traversals, self.cache_dir, progress, self.workers, self.stride
+        return collect_records(
+            self.localizer, traversals, self.cache_dir, source, progress, self.workers, self.stride
         )
 
     def heldout_records(
