@@ -56,26 +56,27 @@ def persistent_fraction(
     if not ok.any():
         return out | {"fraction": 0.0, "status": "insufficient"}
     mu = records.err_ego[ok].mean(axis=0)
-    n_total = 0
-    values = []
-    for k in lags:
-        num = den = 0.0
-        n_k = 0
-        for q in np.unique(records.query_traversal[ok]):
-            rows = np.flatnonzero(records.query_traversal == q)  # frame order
-            won = ok[rows]
-            both = won[:-k] & won[k:] if k < len(rows) else np.zeros(0, bool)
-            if not both.any():
+    num = np.zeros(len(lags))
+    den = np.zeros(len(lags))
+    n_k = np.zeros(len(lags), dtype=np.int64)
+    for q in np.unique(records.query_traversal[ok]):
+        rows = np.flatnonzero(records.query_traversal == q)  # frame order
+        won = ok[rows]
+        e = records.err_ego[rows] - mu
+        for i, k in enumerate(lags):
+            if k >= len(rows):
                 continue
-            a = records.err_ego[rows[:-k][both]] - mu
-            b = records.err_ego[rows[k:][both]] - mu
-            num += float(np.einsum("ij,ij->", a, b))
-            den += 0.5 * float(np.einsum("ij,ij->", a, a) + np.einsum("ij,ij->", b, b))
-            n_k += int(both.sum())
-        if n_k and den > 0:
-            out["per_lag"][str(k)] = num / den
-            values.append(num / den)
-        n_total += n_k
+            both = won[:-k] & won[k:]
+            a, b = e[:-k][both], e[k:][both]
+            num[i] += float(np.einsum("ij,ij->", a, b))
+            den[i] += 0.5 * float(np.einsum("ij,ij->", a, a) + np.einsum("ij,ij->", b, b))
+            n_k[i] += int(both.sum())
+    values = []
+    for i, k in enumerate(lags):
+        if n_k[i] and den[i] > 0:
+            out["per_lag"][str(k)] = float(num[i] / den[i])
+            values.append(out["per_lag"][str(k)])
+    n_total = int(n_k.sum())
     out["n_pairs"] = n_total
     if n_total < min_pairs or not values:
         return out | {"fraction": 0.0, "status": "insufficient"}
