@@ -113,6 +113,10 @@ class SessionService:
     def count(self) -> int:
         return self.store.count()
 
+    def ping(self) -> bool:
+        """The store answers (Redis reachable; always True in memory)."""
+        return self.store.ping()
+
     # -- updates ----------------------------------------------------------------------
     def apply_fix(
         self,

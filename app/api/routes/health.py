@@ -27,7 +27,7 @@ async def readyz(request: Request) -> Any:
         runtime.maybe_follow_current()  # report the version this replica would serve now
     models = runtime.models if runtime is not None else None
     sessions = getattr(request.app.state, "sessions", None)
-    store_ok = sessions is not None and await run_in_threadpool(sessions.store.ping)
+    store_ok = sessions is not None and await run_in_threadpool(sessions.ping)
     ready = runtime is not None and models is not None and store_ok
     body = {
         "status": "ready" if ready else "not_ready",
