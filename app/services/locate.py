@@ -41,15 +41,17 @@ class Located:
     error_model_version: str | None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
-    def measurement(self, timestamp: float) -> Measurement | None:
-        """The filter's input: Gaussian error from the Gaussian model, mixture from the GMM."""
+    def measurement(self, timestamp: float, kind: str = "gaussian") -> Measurement | None:
+        """The filter's input: Gaussian error from the Gaussian model, mixture from the GMM;
+        the persistent fraction of the ``kind`` model the filter will use."""
         w = self.result.winner
         if w is None or self.gaussian is None:
             return None
         mixture = self.gmm.mixture if self.gmm is not None else None
         source = {"traversal": w.traversal, "image_id": w.image_id, "n_kpm": w.n_kpm,
                   "bin": self.gaussian.bin_index, "error_model_version": self.error_model_version}  # fmt: skip
-        rho = self.gaussian.persistent_fraction
+        noise = self.gmm if kind == "gmm" and self.gmm is not None else self.gaussian
+        rho = noise.persistent_fraction
         return Measurement(timestamp, w.pose.xy, self.gaussian.as_gaussian(), mixture, source,
                            persistent_fraction=rho)  # fmt: skip
 

@@ -150,3 +150,28 @@ def test_unknown_session_is_404(client: TestClient, method: str, path: str, payl
 def test_invalid_session_create_is_422(client: TestClient, payload: dict) -> None:
     r = client.post("/v1/sessions", json=payload)
     assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_parameters"
+
+
+def test_a_frame_carries_the_persistent_share_of_the_model_its_filter_uses() -> None:
+    from app.api.routes.sessions import frame_measurement
+    from app.domain.error_model.config import ErrorModelConfig
+    from app.domain.error_model.fit import fit_error_models
+    from app.domain.error_model.records import ErrorRecords
+    from app.domain.types import LocalizationResult, Pose2, VerifiedCandidate
+    from app.services.locate import Located
+
+    rng = np.random.default_rng(0)
+    n = 3000  # ten query traversals of 300 frames won by "m": one shared offset + white
+    recs = ErrorRecords(
+        n_kpm=rng.integers(50, 400, n), err_ego=np.array([1.5, 0.0]) + rng.normal(size=(n, 2)),
+        db_traversal=np.full(n, "m"), query_traversal=np.repeat([f"q{k}" for k in range(10)], 300),
+        db_condition=np.full(n, "day"), query_condition=np.full(n, "day"), status=np.full(n, "ok"),
+    )  # fmt: skip
+    model = fit_error_models(recs, ErrorModelConfig())["m"]
+    g, m = (model.predict(150, 0.0, kind=k) for k in ("gaussian", "gmm"))
+    assert g.persistent_fraction > m.persistent_fraction + 0.1  # the offset is in R only
+    w = VerifiedCandidate("m", 3, "img3", Pose2(1.0, 2.0, 0.0), 200, 150, 0.9)
+    located = Located(LocalizationResult("ok", w, (w,)), g, m, "day", {}, "v1")
+    assert frame_measurement(located, "spf", None, 1.0).persistent_fraction == g.persistent_fraction
+    assert frame_measurement(located, "gsf", None, 1.0).persistent_fraction == m.persistent_fraction
+    assert frame_measurement(located, "spf", "gmm", 1.0).persistent_fraction == m.persistent_fraction

@@ -98,10 +98,10 @@ def frame_measurement(
     located: Any, record_filter: str, model: str | None, timestamp: float
 ) -> Measurement | None:
     """The session's measurement from a located frame, with the error model it asked for."""
-    m = located.measurement(timestamp)
+    kind = model or ("gmm" if record_filter == "gsf" else "gaussian")
+    m = located.measurement(timestamp, kind)
     if m is None:
         return None
-    kind = model or ("gmm" if record_filter == "gsf" else "gaussian")
     if kind == "gaussian":
         return replace(m, error_mixture=None)
     if m.error_mixture is None:

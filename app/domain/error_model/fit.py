@@ -161,7 +161,10 @@ def fit_traversal(
         gmm_cells = {g: fit_gmm_cells(cs, levels, config.gmm) for g, cs in cells.items()}
         gmm = GmmErrorModel(key, binning, levels, gmm_cells)
     data = describe_records(records, key, config, binning)
-    data["persistence"] = persistent_fraction(records, key, fit_on=config.fit_on)
+    data["persistence"] = {  # about the centre each model's noise is taken about
+        "gaussian": persistent_fraction(records, key, fit_on=config.fit_on, center="zero"),
+        "gmm": persistent_fraction(records, key, fit_on=config.fit_on, center="mean"),
+    }
     return TraversalErrorModel(key, gaussian, gmm, config, data, fitted_at)
 
 

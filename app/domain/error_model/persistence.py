@@ -12,7 +12,13 @@ consecutive fixes won by the same traversal, averaged over a few lags,
 
     rho = mean_k  sum_t <e_t - mu, e_{t+k} - mu>  /  sum_t (|e_t - mu|^2 + |e_{t+k} - mu|^2) / 2
 
-with mu the traversal's mean error. The filters then split each fix's covariance
+with mu the centre the filter's noise is taken about. The Gaussian model's R is a
+second moment about *zero* (a bias is in R, not subtracted), so its share is measured
+about zero (``center="zero"``): the traversal's mean offset is itself an error that
+persists, and leaving it out (as ``center="mean"`` does) would call that part of R
+white. The GMM's components carry their own means, which the Gaussian-sum filter
+subtracts, so its share is measured about the traversal's mean error
+(``center="mean"``). The filters then split each fix's covariance
 into a persistent part rho * R, carried beside the state and added to the reported
 position covariance, and a white part (1 - rho) * R, used in the update (a
 "consider" treatment of a bias that cannot be estimated from position fixes alone).
@@ -34,6 +40,7 @@ from app.domain.error_model.records import ErrorRecords
 DEFAULT_LAGS = (1, 2, 5, 10)
 MAX_FRACTION = 0.95  # a filter must keep some white noise to update at all
 MIN_PAIRS = 50
+CENTERS = ("zero", "mean")
 
 
 def persistent_fraction(
@@ -42,20 +49,27 @@ def persistent_fraction(
     lags: Sequence[int] = DEFAULT_LAGS,
     min_pairs: int = MIN_PAIRS,
     fit_on: str = "db",
+    center: str = "mean",
 ) -> dict[str, Any]:
     """Persistent share of ``traversal``'s fix-error variance (see module docstring).
 
     ``fit_on`` "db": the fixes ``traversal`` won as the map; "query": the fixes of
-    ``traversal`` as the query (the paper's literal reading). Returns
-    ``{"fraction", "per_lag", "n_pairs", "lags", "status"}``; the fraction is 0 when
-    fewer than ``min_pairs`` lag pairs exist (``"status": "insufficient"``).
+    ``traversal`` as the query (the paper's literal reading). ``center``: "zero" for a
+    zero-mean noise model (the Gaussian's R), "mean" for one that subtracts the mean
+    (the GMM). Returns ``{"fraction", "per_lag", "n_pairs", "lags", "center",
+    "status"}``; the fraction is 0 when fewer than ``min_pairs`` lag pairs exist
+    (``"status": "insufficient"``).
     """
+    if center not in CENTERS:
+        raise ValueError(f"center must be one of {CENTERS}, got {center!r}")
     own = records.db_traversal if fit_on == "db" else records.query_traversal
     ok = (own == traversal) & (records.status == "ok")
-    out: dict[str, Any] = {"lags": [int(k) for k in lags], "per_lag": {}, "n_pairs": 0}
+    out: dict[str, Any] = {
+        "lags": [int(k) for k in lags], "per_lag": {}, "n_pairs": 0, "center": center
+    }  # fmt: skip
     if not ok.any():
         return out | {"fraction": 0.0, "status": "insufficient"}
-    mu = records.err_ego[ok].mean(axis=0)
+    mu = records.err_ego[ok].mean(axis=0) if center == "mean" else np.zeros(2)
     num = np.zeros(len(lags))
     den = np.zeros(len(lags))
     n_k = np.zeros(len(lags), dtype=np.int64)

@@ -68,10 +68,14 @@ class TraversalErrorModel:
         c = self.data.get("condition")
         return None if c is None else str(c)
 
-    @property
-    def persistence(self) -> float:
-        """Share of the error covariance that persists between fixes (0: none recorded)."""
+    def persistence(self, kind: str = "gaussian") -> float:
+        """Share of the ``kind`` model's error covariance that persists between fixes
+        (0: none recorded). Files of before the per-kind split hold one fraction (about
+        the mean) for both."""
         p = self.data.get("persistence")
+        if not isinstance(p, Mapping):
+            return 0.0
+        p = p.get(kind, p)
         return float(p.get("fraction", 0.0)) if isinstance(p, Mapping) else 0.0
 
     def group_for(self, query_condition: str | None) -> str | None:
@@ -100,7 +104,7 @@ class TraversalErrorModel:
         """The ``kind`` model's answer for one fix (see ``ErrorModel.predict``), with the
         traversal's ``persistent_fraction``."""
         u = self.model(kind).predict(n_kpm, heading, levels=levels, radius=radius, group=group)
-        return replace(u, persistent_fraction=self.persistence)
+        return replace(u, persistent_fraction=self.persistence(kind))
 
     # ---------------------------------------------------------------- serialization
 

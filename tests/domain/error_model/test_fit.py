@@ -152,3 +152,16 @@ def test_shrinkage_weights() -> None:
 def test_fitting_a_traversal_without_fixes_fails_clearly(records: ErrorRecords) -> None:
     with pytest.raises(ValueError, match="no records with a fix for traversal 'elsewhere'"):
         fit_error_models(records, GAUSSIAN_ONLY, traversals=["elsewhere"])
+
+
+def test_persistence_is_per_model_kind_and_old_files_share_one(records: ErrorRecords) -> None:
+    model = fit_error_models(records, ErrorModelConfig())["night_right"]
+    stored = model.data["persistence"]
+    assert stored["gaussian"]["center"] == "zero" and stored["gmm"]["center"] == "mean"
+    for kind in ("gaussian", "gmm"):
+        u = model.predict(150, 0.3, kind=kind)
+        assert u.persistent_fraction == pytest.approx(stored[kind]["fraction"])
+    old = TraversalErrorModel.from_dict(
+        model.to_dict() | {"data": {**model.data, "persistence": {"fraction": 0.4}}}
+    )
+    assert old.persistence("gaussian") == old.persistence("gmm") == 0.4

@@ -60,3 +60,21 @@ def test_the_query_reading_uses_the_query_column(rng) -> None:
     got = persistent_fraction(swapped, "m", fit_on="query")
     assert got["status"] == "ok" and abs(got["fraction"] - 0.8) < 0.12
     assert persistent_fraction(swapped, "m")["status"] == "insufficient"  # no db "m"
+
+
+def test_a_shared_mean_offset_persists_about_zero_not_about_the_mean(rng) -> None:
+    # every query traversal has the same offset (1, 0.5): white about the mean, but a
+    # zero-mean noise model (the Gaussian's R) holds it and must call it persistent
+    r = records_with(rng, 0.0, n_queries=10)
+    shifted = ErrorRecords(r.n_kpm, r.err_ego + np.array([1.0, 0.5]), r.db_traversal,
+                           r.query_traversal, r.db_condition, r.query_condition, r.status)  # fmt: skip
+    about_mean = persistent_fraction(shifted, "m", center="mean")
+    about_zero = persistent_fraction(shifted, "m", center="zero")
+    assert about_mean["center"] == "mean" and about_mean["fraction"] < 0.05
+    share = 1.25 / (1.25 + 2.0)  # offset |mu|^2 over |mu|^2 + white variance (2 x 1)
+    assert about_zero["center"] == "zero" and abs(about_zero["fraction"] - share) < 0.05
+
+
+def test_unknown_center_is_refused(rng) -> None:
+    with pytest.raises(ValueError, match="center"):
+        persistent_fraction(records_with(rng, 0.5), "m", center="median")
