@@ -174,4 +174,6 @@ def test_a_frame_carries_the_persistent_share_of_the_model_its_filter_uses() -> 
     located = Located(LocalizationResult("ok", w, (w,)), g, m, "day", {}, "v1")
     assert frame_measurement(located, "spf", None, 1.0).persistent_fraction == g.persistent_fraction
     assert frame_measurement(located, "gsf", None, 1.0).persistent_fraction == m.persistent_fraction
-    assert frame_measurement(located, "spf", "gmm", 1.0).persistent_fraction == m.persistent_fraction
+    assert (
+        frame_measurement(located, "spf", "gmm", 1.0).persistent_fraction == m.persistent_fraction
+    )
