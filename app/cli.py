@@ -166,6 +166,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         report = evaluate_filters(
             Path(args.bundle), args.queries, corrupt=args.corrupt,
             out_dir=Path(args.out) if args.out else None, pair_stride=args.pair_stride,
+            reject_outliers=args.reject_outliers,
         )  # fmt: skip
     _print_json(report) if args.json else print(json.dumps(report, indent=1))
     return 0
@@ -298,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--corrupt", choices=["blur", "saltpepper"], help="filters: corrupt ~5%% of frames"
     )
     s.add_argument("--out", help="folder for PNG / markdown reports")
+    s.add_argument(
+        "--reject-outliers", action="store_true",
+        help="filters: do not fuse fixes that fail the chi-square gate (off, as in the paper)",
+    )  # fmt: skip
     _error_model_args(s)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_evaluate)

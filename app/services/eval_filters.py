@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,7 @@ class FilterRun:
     mean_xy: npt.NDArray[np.float64]  # (N, 2), NaN before the first fix
     level_of_truth: npt.NDArray[np.float64]  # (N,) smallest credible level holding the truth
     started: npt.NDArray[np.bool_]
+    n_rejected: int = 0  # fixes the chi-square gate kept out (reject_outliers only)
 
     def d_err(self, truth: npt.NDArray[np.float64]) -> float | None:
         """Mean distance error over the frames after the first fix; None if there was none."""
@@ -107,6 +108,7 @@ def run_filter(
     level = np.ones(n)
     started = np.zeros(n, bool)
     belief = None
+    rejected = 0
     for i in range(n):
         t = float(run.timestamp[i])
         if run.ok[i]:
@@ -115,7 +117,8 @@ def run_filter(
             if belief is None:
                 belief = flt.initialize(m, float(run.match_heading[i]))
             else:
-                belief = flt.update(belief, m).posterior  # type: ignore[arg-type]
+                update = flt.update(belief, m)  # type: ignore[arg-type]
+                belief, rejected = update.posterior, rejected + int(update.rejected)
         elif belief is not None:
             belief = flt.predict(belief, t)  # type: ignore[arg-type]
         if belief is None:
@@ -126,7 +129,7 @@ def run_filter(
         level[i] = float(
             np.asarray(credible_level(pos, run.true_xy[i], n_samples=hdr_samples)).reshape(-1)[0]
         )
-    return FilterRun(method, mean, level, started)
+    return FilterRun(method, mean, level, started, rejected)
 
 
 def _validation_errors(
@@ -226,8 +229,12 @@ def evaluate_filters(
     config: ErrorModelConfig | None = None,
     seed: int = 0,
     pair_stride: int = 1,
+    reject_outliers: bool = False,
 ) -> dict[str, Any]:
-    """``credloc evaluate filters``: the four methods on each held-out query traversal."""
+    """``credloc evaluate filters``: the four methods on each held-out query traversal.
+
+    ``reject_outliers`` turns on every filter's chi-square gate (fixes failing the NIS
+    test are not fused); off by default, as in the paper's Table II."""
     bundle = open_bundle(bundle_root, require=("features", "index"))
     unknown = [q for q in queries if q not in bundle.traversal_names()]
     if unknown:
@@ -243,7 +250,7 @@ def evaluate_filters(
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
     for q in queries:
         run = ws_query_run(ws, q, database, _corruption(bundle, q, corrupt, seed))
-        spf_cfg = motion_preset(run)
+        spf_cfg = replace(motion_preset(run), reject_outliers=reject_outliers)
         est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
         cov_c, mix_c = tune_constant_cov(ws, database, bundle.info(q).condition, spf_cfg)
         runs = [
@@ -271,6 +278,7 @@ def evaluate_filters(
                 "d_err_m": r.d_err(run.true_xy),
                 "credibility": r.credibility(),
                 "n_scored": int(r.started.sum()),
+                "n_rejected": r.n_rejected,
             }
             for r in runs
         }

@@ -75,6 +75,9 @@ def test_evaluate_calibration_cli_prints_the_documented_shape(tiny: Path) -> Non
             assert all(0.0 <= v <= 1.0 for v in r[kind]["coverage"].values())
 
 
+METHOD_NAMES = ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf")
+
+
 def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path) -> None:
     query = open_bundle(tiny).traversal_names("query")
     out = tmp_path / "filters"
@@ -90,6 +93,19 @@ def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path
         assert set(m["credibility"]) == {"0.68", "0.95", "0.997"}
         assert all(0.0 <= v <= 1.0 for v in m["credibility"].values())
     assert any(p.suffix == ".png" for p in out.rglob("*"))
+    assert all(methods[name]["n_rejected"] == 0 for name in METHOD_NAMES)  # gate off
+
+
+def test_evaluate_filters_can_gate_outliers(tiny: Path) -> None:
+    from app.services.eval_filters import evaluate_filters
+
+    query = open_bundle(tiny).traversal_names("query")[0]
+    off = evaluate_filters(tiny, [query])[query]
+    on = evaluate_filters(tiny, [query], reject_outliers=True)[query]
+    for name in METHOD_NAMES:
+        assert off[name]["n_rejected"] == 0
+        assert 0 <= on[name]["n_rejected"] < on["measurement"]["n_frames"]
+        assert on[name]["n_scored"] == off[name]["n_scored"]
 
 
 def test_evaluate_refuses_an_unknown_query_traversal(tiny: Path) -> None:
