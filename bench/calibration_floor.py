@@ -71,14 +71,15 @@ def gaussian_expectation(
     pairs: list[npt.NDArray], rng: np.random.Generator, draws: int, worlds: int = 400
 ) -> tuple[npt.NDArray, npt.NDArray, npt.NDArray]:
     """Between-pair covariance S (of the pair offsets), within-pair covariance W (of the
-    residuals, frames pooled, the 5 % largest - fixes at a wrong place - left out), and the ECE of the exact predictive N(0, S + W) on
-    ``worlds`` simulated held-out traversals of 700 fixes, each with one offset ~ N(0, S):
-    the ECE one held-out traversal is expected to show under a perfect Gaussian model."""
+    residuals, frames pooled, the 5 % largest - fixes at a wrong place - left out), and
+    the ECE of the exact predictive N(0, S + W) on ``worlds`` simulated held-out
+    traversals of 700 fixes, each with one offset ~ N(0, S): the ECE one held-out
+    traversal is expected to show under a perfect Gaussian model."""
     offsets = np.array([np.median(e, axis=0) for e in pairs])
     S = offsets.T @ offsets / len(offsets)
     resid = np.concatenate([e - np.median(e, axis=0) for e in pairs])
     norm = np.linalg.norm(resid, axis=1)
-    W = np.cov(resid[norm <= np.quantile(norm, 0.95)].T)  # wrong places (top 5 %) left out
+    W = np.cov(resid[norm <= np.quantile(norm, 0.95)].T)
     Ls, Lw = np.linalg.cholesky(S + 1e-9 * np.eye(2)), np.linalg.cholesky(W)
     pop = rng.normal(size=(draws, 2)) @ Ls.T + rng.normal(size=(draws, 2)) @ Lw.T
     bounds = np.quantile(np.linalg.norm(pop, axis=1), LEVELS)

@@ -253,26 +253,17 @@ def evaluate_filters(
         spf_cfg = replace(motion_preset(run), reject_outliers=reject_outliers)
         est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
         cov_c, mix_c = tune_constant_cov(ws, database, bundle.info(q).condition, spf_cfg)
-        runs = [
-            run_filter(run, constant_noise(run, cov_c, None), spf_cfg, False, METHODS[0]),
-            run_filter(run, model_noise(run, models, est, "gaussian"), spf_cfg, False, METHODS[1]),
-            run_filter(run, constant_noise(run, cov_c, mix_c), spf_cfg, True, METHODS[2]),
-            run_filter(run, model_noise(run, models, est, "gmm"), spf_cfg, True, METHODS[3]),
-            run_filter(
-                run,
-                model_noise(run, models, est, "gaussian", persistent=False),
-                spf_cfg,
-                False,
-                INDEPENDENT[0],
-            ),  # fmt: skip
-            run_filter(
-                run,
-                model_noise(run, models, est, "gmm", persistent=False),
-                spf_cfg,
-                True,
-                INDEPENDENT[1],
-            ),  # fmt: skip
+        # (noise, GSF?, method): the four methods, then the two model methods with every
+        # fix independent (the paper's filters)
+        specs = [
+            (constant_noise(run, cov_c, None), False, METHODS[0]),
+            (model_noise(run, models, est, "gaussian"), False, METHODS[1]),
+            (constant_noise(run, cov_c, mix_c), True, METHODS[2]),
+            (model_noise(run, models, est, "gmm"), True, METHODS[3]),
+            (model_noise(run, models, est, "gaussian", persistent=False), False, INDEPENDENT[0]),
+            (model_noise(run, models, est, "gmm", persistent=False), True, INDEPENDENT[1]),
         ]
+        runs = [run_filter(run, noise, spf_cfg, gsf, name) for noise, gsf, name in specs]
         report[q] = {
             r.method: {
                 "d_err_m": r.d_err(run.true_xy),
