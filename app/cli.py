@@ -167,6 +167,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             Path(args.bundle), args.queries, corrupt=args.corrupt,
             out_dir=Path(args.out) if args.out else None, pair_stride=args.pair_stride,
             reject_outliers=args.reject_outliers,
+            **({} if args.restart_after is None else {"restart_after": args.restart_after}),
         )  # fmt: skip
     _print_json(report) if args.json else print(json.dumps(report, indent=1))
     return 0
@@ -237,6 +238,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="credloc", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -302,6 +310,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--reject-outliers", action="store_true",
         help="filters: do not fuse fixes that fail the chi-square gate (off, as in the paper)",
+    )  # fmt: skip
+    s.add_argument(
+        "--restart-after", type=_non_negative_int, default=None, metavar="K",
+        help="filters: restart from the fix that makes K in a row fail the gate (default: "
+        "the service's, filters.config.RESTART_AFTER; 0: never, the paper's filters)",
     )  # fmt: skip
     _error_model_args(s)
     s.add_argument("--json", action="store_true")

@@ -96,5 +96,6 @@ def session_defaults(settings: Settings) -> SessionDefaults:
     return SessionDefaults(
         gate_level=settings.filter.chi2_level,
         reject_outliers=settings.filter.reject_outliers,
+        restart_after=settings.filter.restart_after,
         gsf_components=settings.filter.gsf_components,
     )

@@ -47,6 +47,13 @@ class SessionOptions(BaseModel):
     preset: Literal["car", "pedestrian"] = "car"
     chi2_level: float | None = Field(None, gt=0.0, lt=1.0)
     reject_outliers: bool | None = None
+    restart_after: int | None = Field(
+        None,
+        ge=0,
+        le=1000,
+        description="restart the filter from the fix that makes this many in a row fail "
+        "the chi-square gate (0: never; default: the service's, 10)",
+    )
     gsf_components: int | None = Field(None, ge=1, le=16)
     model: Literal["gaussian", "gmm"] | None = Field(
         None,

@@ -6,6 +6,7 @@ the HTTP edge. Arrays are numpy float64 unless stated.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -193,6 +194,9 @@ class Measurement:
     persists from fix to fix (``app.domain.error_model.persistence``). A filter updates
     with the white part (:meth:`white`) and carries ``rho * error.cov``
     (:meth:`persistent_cov`) beside its state; 0 treats every fix as independent.
+
+    ``heading`` (map frame, optional) is the heading of the matched map image: what a
+    filter starts from when it (re)initialises on this fix.
     """
 
     timestamp: float
@@ -201,6 +205,7 @@ class Measurement:
     error_mixture: GaussianMixture | None = None
     source: dict[str, Any] = field(default_factory=dict)
     persistent_fraction: float = 0.0
+    heading: float | None = None
 
     def __post_init__(self) -> None:
         p = _as_float(self.position, "position").reshape(-1)
@@ -215,6 +220,10 @@ class Measurement:
         rho = float(self.persistent_fraction)
         if not 0.0 <= rho < 1.0:
             raise ValueError(f"persistent_fraction must be in [0, 1), got {rho!r}")
+        if self.heading is not None:
+            if not math.isfinite(self.heading):
+                raise ValueError(f"heading must be finite, got {self.heading!r}")
+            object.__setattr__(self, "heading", float(self.heading))
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "persistent_fraction", rho)
 
@@ -233,7 +242,8 @@ class Measurement:
         mix = self.error_mixture
         if mix is not None:
             mix = GaussianMixture(mix.weights, mix.means, keep * mix.covs)
-        return Measurement(self.timestamp, self.position, err, mix, self.source)
+        return Measurement(self.timestamp, self.position, err, mix, self.source,
+                           heading=self.heading)  # fmt: skip
 
 
 def wrap_angle(a: npt.ArrayLike) -> Any:

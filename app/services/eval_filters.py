@@ -35,6 +35,7 @@ import numpy.typing as npt
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.filters import (
     FILTER_PRESETS,
+    RESTART_AFTER,
     GaussianSumFilter,
     GsfConfig,
     SigmaPointFilter,
@@ -71,6 +72,7 @@ class FilterRun:
     level_of_truth: npt.NDArray[np.float64]  # (N,) smallest credible level holding the truth
     started: npt.NDArray[np.bool_]
     n_rejected: int = 0  # fixes the chi-square gate kept out (reject_outliers only)
+    n_restarts: int = 0  # track-loss restarts (restart_after fixes in a row failed the gate)
 
     def d_err(self, truth: npt.NDArray[np.float64]) -> float | None:
         """Mean distance error over the frames after the first fix; None if there was none."""
@@ -108,17 +110,20 @@ def run_filter(
     level = np.ones(n)
     started = np.zeros(n, bool)
     belief = None
-    rejected = 0
+    rejected = restarts = 0
     for i in range(n):
         t = float(run.timestamp[i])
         if run.ok[i]:
             err, mix, rho = noise(i)
-            m = Measurement(t, run.fix_xy[i], err, mix if gsf else None, persistent_fraction=rho)
+            m = Measurement(t, run.fix_xy[i], err, mix if gsf else None, persistent_fraction=rho,
+                            heading=float(run.match_heading[i]))  # fmt: skip
             if belief is None:
-                belief = flt.initialize(m, float(run.match_heading[i]))
+                belief = flt.initialize(m)
             else:
                 update = flt.update(belief, m)  # type: ignore[arg-type]
-                belief, rejected = update.posterior, rejected + int(update.rejected)
+                belief = update.posterior
+                rejected += int(update.rejected)
+                restarts += int(update.restarted)
         elif belief is not None:
             belief = flt.predict(belief, t)  # type: ignore[arg-type]
         if belief is None:
@@ -129,7 +134,7 @@ def run_filter(
         level[i] = float(
             np.asarray(credible_level(pos, run.true_xy[i], n_samples=hdr_samples)).reshape(-1)[0]
         )
-    return FilterRun(method, mean, level, started, rejected)
+    return FilterRun(method, mean, level, started, rejected, restarts)
 
 
 def _validation_errors(
@@ -230,11 +235,14 @@ def evaluate_filters(
     seed: int = 0,
     pair_stride: int = 1,
     reject_outliers: bool = False,
+    restart_after: int = RESTART_AFTER,
 ) -> dict[str, Any]:
     """``credloc evaluate filters``: the four methods on each held-out query traversal.
 
     ``reject_outliers`` turns on every filter's chi-square gate (fixes failing the NIS
-    test are not fused); off by default, as in the paper's Table II."""
+    test are not fused); off by default, as in the paper's Table II. ``restart_after``
+    K restarts a filter from the fix that makes K in a row fail the gate (the service's
+    default; 0 for the paper's filters, which never restart)."""
     bundle = open_bundle(bundle_root, require=("features", "index"))
     unknown = [q for q in queries if q not in bundle.traversal_names()]
     if unknown:
@@ -250,7 +258,8 @@ def evaluate_filters(
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
     for q in queries:
         run = ws_query_run(ws, q, database, _corruption(bundle, q, corrupt, seed))
-        spf_cfg = replace(motion_preset(run), reject_outliers=reject_outliers)
+        spf_cfg = replace(motion_preset(run), reject_outliers=reject_outliers,
+                          restart_after=restart_after)  # fmt: skip
         est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
         cov_c, mix_c = tune_constant_cov(ws, database, bundle.info(q).condition, spf_cfg)
         # (noise, GSF?, method): the four methods, then the two model methods with every
@@ -270,6 +279,7 @@ def evaluate_filters(
                 "credibility": r.credibility(),
                 "n_scored": int(r.started.sum()),
                 "n_rejected": r.n_rejected,
+                "n_restarts": r.n_restarts,
             }
             for r in runs
         }

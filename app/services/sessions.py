@@ -19,6 +19,7 @@ import numpy as np
 from app.domain.errors import InvalidInput, SessionConflict
 from app.domain.filters import (
     FILTER_PRESETS,
+    RESTART_AFTER,
     GaussianSumFilter,
     GsfBelief,
     GsfConfig,
@@ -45,6 +46,7 @@ class SessionDefaults:
 
     gate_level: float = 0.99
     reject_outliers: bool = False
+    restart_after: int = RESTART_AFTER  # fixes in a row failing the gate before a restart
     gsf_components: int = 2
     max_gap_s: float = 30.0  # after a longer gap without fixes the filter restarts
 
@@ -62,6 +64,7 @@ def build_config(
         FILTER_PRESETS[preset],
         gate_level=float(options.get("chi2_level", defaults.gate_level)),
         reject_outliers=bool(options.get("reject_outliers", defaults.reject_outliers)),
+        restart_after=int(options.get("restart_after", defaults.restart_after)),
     )
     if kind == "spf":
         return spf
@@ -136,13 +139,18 @@ class SessionService:
             flt = self._filter(config)
             if odometry is not None and belief is not None:
                 belief = flt.update_odometry(belief, odometry).posterior  # type: ignore[arg-type]
+            if heading is not None:
+                measurement_h = replace(measurement, heading=heading)
+            else:
+                measurement_h = measurement
             if belief is None or (gap is not None and gap > self.defaults.max_gap_s):
-                posterior = flt.initialize(measurement, heading if heading is not None else 0.0)
+                posterior = flt.initialize(measurement_h)
                 update = None
             else:
-                update = flt.update(belief, measurement)  # type: ignore[arg-type]
+                update = flt.update(belief, measurement_h)  # type: ignore[arg-type]
                 posterior = update.posterior
-            out.update(summarize(posterior, update, restarted=update is None, fix=fix))
+            restarted = update is None or update.restarted
+            out.update(summarize(posterior, update, restarted=restarted, fix=fix))
             return _advance(old, config, posterior, measurement.timestamp, out)
 
         return self.store.update(session_id, mutate), out
@@ -259,6 +267,7 @@ def summarize(
             "chi2_threshold": float(update.chi2_threshold),
             "passed": bool(update.passed),
             "rejected": bool(update.rejected),
+            "failed_in_a_row": int(update.posterior.failed_run),
             "innovation": np.asarray(update.innovation).tolist(),
         },
         "restarted": restarted,

@@ -144,12 +144,38 @@ def test_unknown_session_is_404(client: TestClient, method: str, path: str, payl
         {"vehicle_id": ""},
         {"vehicle_id": "v", "filter": "ekf"},
         {"vehicle_id": "v", "options": {"preset": "boat"}},
+        {"vehicle_id": "v", "options": {"restart_after": -1}},
+        {"vehicle_id": "v", "options": {"restart_after": 2.5}},
     ],
-    ids=["empty-vehicle", "filter", "preset"],
+    ids=["empty-vehicle", "filter", "preset", "restart-negative", "restart-fraction"],
 )
 def test_invalid_session_create_is_422(client: TestClient, payload: dict) -> None:
     r = client.post("/v1/sessions", json=payload)
     assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_parameters"
+
+
+@pytest.mark.parametrize("filter_kind", ["spf", "gsf"])
+def test_a_run_of_fixes_off_the_track_restarts_the_session(
+    client: TestClient, filter_kind: str
+) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v", "filter": filter_kind,
+                                            "options": {"restart_after": 3}}).json()["id"]  # fmt: skip
+    for k in range(6):
+        r = client.post(f"/v1/sessions/{sid}/fixes", json=_fix(k * 0.5, 5.0 * k))
+        assert r.status_code == 200 and r.json()["restarted"] is (k == 0)  # first fix starts
+    far = [(-900.0, 800.0), (1200.0, -1500.0), (400.0, 300.0)]  # each far from all else
+    for i, (x, y) in enumerate(far):
+        fix = {**_fix(3.0 + 0.5 * i, x), "position": {"x": x, "y": y}, "heading": 1.0}
+        body = client.post(f"/v1/sessions/{sid}/fixes", json=fix).json()
+        assert body["update"]["passed"] is False
+        assert body["restarted"] is (i == 2)
+        assert body["update"]["failed_in_a_row"] == (0 if i == 2 else i + 1)
+    post = body["posterior"]["mean"]
+    assert abs(post["x"] - 400.0) < 1.0 and abs(post["y"] - 300.0) < 1.0
+    assert post["heading"] == pytest.approx(1.0)
+    # the stored state carries the run, so the next replica continues it
+    got = client.get(f"/v1/sessions/{sid}").json()
+    assert got["last"]["restarted"] is True
 
 
 def test_a_frame_carries_the_persistent_share_of_the_model_its_filter_uses() -> None:

@@ -8,6 +8,7 @@ only orchestrate them and turn immutable beliefs into new beliefs plus an ``Upda
 from app.domain.filters.base import Filter
 from app.domain.filters.config import (
     FILTER_PRESETS,
+    RESTART_AFTER,
     FilterStateError,
     GsfConfig,
     InitialPrior,
@@ -28,6 +29,7 @@ from app.domain.filters.state import (
 
 __all__ = [
     "FILTER_PRESETS",
+    "RESTART_AFTER",
     "FORMAT_VERSION",
     "PROCESS_NOISE_PRESETS",
     "Filter",

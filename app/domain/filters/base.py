@@ -14,8 +14,9 @@ B = TypeVar("B", SpfBelief, GsfBelief)
 class Filter(Protocol[B]):
     """Beliefs in, beliefs out: a filter object holds configuration, never session state."""
 
-    def initialize(self, measurement: Measurement, heading: float) -> B:
-        """Belief from the first fix and the heading of its matched map image."""
+    def initialize(self, measurement: Measurement, heading: float | None = None) -> B:
+        """Belief from the first fix and the heading of its matched map image
+        (``heading``, else ``measurement.heading``)."""
         ...
 
     def predict(self, belief: B, timestamp: float) -> B:
@@ -23,7 +24,9 @@ class Filter(Protocol[B]):
         ...
 
     def update(self, belief: B, measurement: Measurement) -> Update:
-        """Predict to the fix's time and correct; the Update carries the provenance."""
+        """Predict to the fix's time and correct (or restart from the fix when
+        ``restart_after`` fixes in a row failed the gate); the Update carries the
+        provenance."""
         ...
 
     def update_odometry(self, belief: B, odometry: Odometry) -> Update:

@@ -46,7 +46,14 @@ class SpfConfig:
     predicted covariance is PSD by construction and the circular heading mean is a
     proper weighted mean); the sigma points then sit at ``sqrt(5)`` sigma.
     ``gate_level`` is the chi-square level of the NIS test; with ``reject_outliers`` a
-    failing fix leaves the belief at its prior. ``min_eigenvalue`` floors P.
+    failing fix leaves the belief at its prior. ``restart_after`` K > 0 declares the
+    track lost when K fixes in a row fail the test and restarts the filter from the
+    K-th (as from a first fix): a filter pulled off by a stretch of wrong-place fixes
+    can otherwise reach a state the fixes no longer correct (e.g. a spinning yaw rate,
+    under which position no longer depends on it); 0 never restarts. Only fixes whose
+    rms error radius is at most ``restart_max_ratio`` times the track's predicted one
+    count toward (or reset) the run.
+    ``min_eigenvalue`` floors P.
     """
 
     noise: ProcessNoise = field(default_factory=ProcessNoise)
@@ -56,12 +63,17 @@ class SpfConfig:
     kappa: float = 0.0
     gate_level: float = 0.99
     reject_outliers: bool = False
+    restart_after: int = 0
+    restart_max_ratio: float = 10.0
     min_eigenvalue: float = 1e-9
 
     def __post_init__(self) -> None:
-        _check_positive(self, ("alpha", "min_eigenvalue"))
+        _check_positive(self, ("alpha", "min_eigenvalue", "restart_max_ratio"))
         if not 0.0 < self.gate_level < 1.0:
             raise ValueError(f"gate_level must lie in (0, 1), got {self.gate_level!r}")
+        k = self.restart_after
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ValueError(f"restart_after must be an int >= 0, got {k!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return _to_dict(self)
@@ -124,6 +136,13 @@ def _from_dict(cls: type, d: Any) -> Any:
     except (TypeError, ValueError) as e:
         raise FilterStateError(f"broken {cls.__name__}: {e}") from e
 
+
+# the service's and the evaluation's restart_after: after 10 fixes in a row outside the
+# 99 % gate (about a second of frames) the track is taken as lost. A consistent filter
+# fails 10 in a row practically never; one spun off by wrong-place fixes fails them all.
+# Shorter runs are what wrong-place stretches last on the paper route (up to 9 frames):
+# restarting on those jumps the track to the wrong place (docs/filters.md).
+RESTART_AFTER = 10
 
 FILTER_PRESETS: dict[str, SpfConfig] = {
     "car": SpfConfig(

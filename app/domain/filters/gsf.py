@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from app.domain.filters.config import GsfConfig
-from app.domain.filters.integrity import gate, innovation_stats
+from app.domain.filters.integrity import gate, informative_fix, innovation_stats
 from app.domain.filters.motion import (
     Odometry,
     position_of,
@@ -24,7 +24,7 @@ from app.domain.filters.motion import (
     state_residual,
 )
 from app.domain.filters.reduction import moment_match, prune, reduce_mixture
-from app.domain.filters.spf import MeasurementFn, SigmaPointFilter, time_step
+from app.domain.filters.spf import MeasurementFn, SigmaPointFilter, start_heading, time_step
 from app.domain.filters.state import GsfBelief, Update
 from app.domain.types import FloatArray, GaussianMixture, Measurement
 
@@ -36,8 +36,10 @@ class GaussianSumFilter:
         self.config = config if config is not None else GsfConfig()
         self.spf = spf if spf is not None else SigmaPointFilter(self.config.spf)
 
-    def initialize(self, measurement: Measurement, heading: float) -> GsfBelief:
-        """One mixand per error component (position z - mu_l, cov Sigma_l), then reduced."""
+    def initialize(self, measurement: Measurement, heading: float | None = None) -> GsfBelief:
+        """One mixand per error component (position z - mu_l, cov Sigma_l), then reduced;
+        heading as in ``SigmaPointFilter.initialize``."""
+        heading = start_heading(measurement, heading)
         mix = error_mixture_of(measurement.white())
         moments = [
             self.spf.initial_moments(measurement.position - mix.means[i], mix.covs[i], heading)
@@ -68,7 +70,8 @@ class GaussianSumFilter:
         mix = error_mixture_of(measurement.white())
         zs = measurement.position[None, :] - mix.means
         return self._update_bank(prior, zs, mix.covs, mix.weights, position_of,
-                                 measurement.source, measurement.persistent_cov())  # fmt: skip
+                                 measurement.source, measurement.persistent_cov(),
+                                 measurement)  # fmt: skip
 
     def update_odometry(self, belief: GsfBelief, odometry: Odometry) -> Update:
         """Predict to the reading's time, then correct every mixand with speed / yaw rate."""
@@ -76,7 +79,7 @@ class GaussianSumFilter:
         hx = select_states(odometry.indices)
         zs, Rs = odometry.z()[None], odometry.R()[None]
         return self._update_bank(
-            prior, zs, Rs, np.ones(1), hx, {"kind": "odometry"}, prior.bias_cov
+            prior, zs, Rs, np.ones(1), hx, {"kind": "odometry"}, prior.bias_cov, None
         )
 
     def _update_bank(
@@ -88,7 +91,9 @@ class GaussianSumFilter:
         hx: MeasurementFn,
         source: dict[str, Any],
         bias_cov: FloatArray | None,
+        fix: Measurement | None,
     ) -> Update:
+        """The (mixand x component) update; ``fix`` None (odometry) never restarts."""
         m = prior.mixture
         pairs = [self.spf.correct(m.means[j], m.covs[j], zs, Rs, hx) for j in range(m.n_components)]
         means = np.concatenate([c.means for c in pairs])
@@ -101,23 +106,33 @@ class GaussianSumFilter:
         log_evidence = _log_sum_exp(log_w)
         y, S, nis = _matched_innovation(np.exp(log_prior - _log_sum_exp(log_prior)), ys, Ss)
         cfg = self.config.spf
-        threshold, passed, rejected = gate(nis, ys.shape[1], cfg.gate_level, cfg.reject_outliers)
-        posterior = prior
-        if not rejected:
+        counts = fix is not None and informative_fix(
+            fix.error.cov, _position_cov(m), cfg.restart_max_ratio
+        )
+        g = gate(nis, ys.shape[1], cfg.gate_level, cfg.reject_outliers, prior.failed_run,
+                 cfg.restart_after, counts=counts)  # fmt: skip
+        if g.restart:
+            assert fix is not None
+            posterior = self.initialize(fix)
+        elif g.rejected:
+            posterior = GsfBelief(prior.mixture, prior.timestamp, prior.bias_cov, g.failed_run)
+        else:
             w, x, P = self._condense(np.exp(log_w - log_evidence), means, covs)
-            posterior = GsfBelief(GaussianMixture(w, x, P), prior.timestamp, bias_cov)
+            posterior = GsfBelief(GaussianMixture(w, x, P), prior.timestamp, bias_cov,
+                                  g.failed_run)  # fmt: skip
         return Update(
             posterior=posterior,
             prior=prior,
             innovation=y,
             S=S,
             nis=nis,
-            chi2_threshold=threshold,
-            passed=passed,
-            rejected=rejected,
+            chi2_threshold=g.threshold,
+            passed=g.passed,
+            rejected=g.rejected,
             source=dict(source),
             log_likelihood=log_evidence,
             pair_nis=np.concatenate([c.nis for c in pairs]),
+            restarted=g.restart,
         )
 
     def _condense(
@@ -135,6 +150,12 @@ def error_mixture_of(measurement: Measurement) -> GaussianMixture:
     if measurement.error_mixture is not None:
         return measurement.error_mixture
     return GaussianMixture.single(measurement.error)
+
+
+def _position_cov(m: GaussianMixture) -> FloatArray:
+    """(2, 2) covariance of the mixture's position marginal (moment-matched)."""
+    _, cov = moment_match(m.weights, m.means[:, :2], m.covs[:, :2, :2])
+    return cov
 
 
 def _log_sum_exp(a: FloatArray) -> float:

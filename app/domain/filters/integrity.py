@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -42,8 +43,54 @@ def innovation_stats(y: FloatArray, S: FloatArray) -> tuple[FloatArray, FloatArr
     return nis, -0.5 * (nis + log_det + k * math.log(2.0 * math.pi))
 
 
-def gate(nis: float, dof: int, level: float, reject: bool) -> tuple[float, bool, bool]:
-    """The chi-square test of one update: (threshold, passed, rejected)."""
+def informative_fix(fix_cov: FloatArray, prior_position_cov: FloatArray, max_ratio: float) -> bool:
+    """Whether a fix may count toward a restart: its error's rms radius is at most
+    ``max_ratio`` times the track's predicted one (trace ratio <= max_ratio^2).
+
+    A fix that knows its position only to +-200 m cannot say a track known to +-3 m is
+    lost, however many such fixes fail the gate in a row: on the paper route that is
+    what corrupted frames do, verifying at the same wrong image with a few dozen
+    inliers.
+    """
+    return bool(np.trace(fix_cov) <= max_ratio**2 * np.trace(prior_position_cov))
+
+
+@dataclass(frozen=True, slots=True)
+class GateOutcome:
+    """The chi-square test of one update and what the filter does about it.
+
+    ``failed_run`` is the count of fixes in a row failing the test, this one included;
+    ``restart`` says it reached ``restart_after`` (the filter starts afresh from this fix).
+    """
+
+    threshold: float
+    passed: bool
+    rejected: bool
+    failed_run: int
+    restart: bool
+
+
+def gate(
+    nis: float,
+    dof: int,
+    level: float,
+    reject: bool,
+    failed_run: int = 0,
+    restart_after: int = 0,
+    counts: bool = True,
+) -> GateOutcome:
+    """Test one update's NIS against chi-square(dof) at ``level``.
+
+    ``failed_run`` is the prior's count of consecutive failures; ``counts`` False (an
+    odometry reading, or a fix too vague to say the track is lost: see
+    ``informative_fix``) leaves it unchanged and never restarts. A restart supersedes
+    rejection: the fix that completes the run is the one the filter restarts from.
+    """
     threshold = chi2_threshold(level, dof)
     passed = bool(nis <= threshold)
-    return threshold, passed, bool(reject and not passed)
+    if not counts:
+        return GateOutcome(threshold, passed, bool(reject and not passed), failed_run, False)
+    run = 0 if passed else failed_run + 1
+    restart = bool(restart_after > 0 and run >= restart_after)
+    return GateOutcome(threshold, passed, bool(reject and not passed and not restart),
+                       0 if restart else run, restart)  # fmt: skip

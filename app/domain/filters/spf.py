@@ -19,7 +19,7 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from app.domain.filters.config import SpfConfig
-from app.domain.filters.integrity import gate, innovation_stats
+from app.domain.filters.integrity import gate, informative_fix, innovation_stats
 from app.domain.filters.motion import (
     HEADING,
     SPEED,
@@ -167,8 +167,10 @@ class SigmaPointFilter:
 
     # ---- beliefs in, beliefs out -------------------------------------------------
 
-    def initialize(self, measurement: Measurement, heading: float) -> SpfBelief:
-        """Belief from a first fix and the heading of its matched map image."""
+    def initialize(self, measurement: Measurement, heading: float | None = None) -> SpfBelief:
+        """Belief from a first fix and the heading of its matched map image
+        (``heading``, else ``measurement.heading``, else 0)."""
+        heading = start_heading(measurement, heading)
         white = measurement.white()
         z = white.position - white.error.mean
         x, P = self.initial_moments(z, white.error.cov, heading)
@@ -189,7 +191,7 @@ class SigmaPointFilter:
         white = measurement.white()
         z = white.position - white.error.mean
         c = self.correct(prior.state.mean, prior.state.cov, z[None], white.error.cov[None])
-        return self._record(prior, c, measurement.source, measurement.persistent_cov())
+        return self._record(prior, c, measurement.source, measurement.persistent_cov(), measurement)
 
     def update_odometry(self, belief: SpfBelief, odometry: Odometry) -> Update:
         """Predict to the reading's time, then correct with measured speed / yaw rate."""
@@ -198,32 +200,45 @@ class SigmaPointFilter:
         c = self.correct(
             prior.state.mean, prior.state.cov, odometry.z()[None], odometry.R()[None], hx
         )
-        return self._record(prior, c, {"kind": "odometry"}, prior.bias_cov)
+        return self._record(prior, c, {"kind": "odometry"}, prior.bias_cov, None)
 
     def _record(
-        self, prior: SpfBelief, c: Correction, source: dict[str, Any], bias_cov: FloatArray | None
+        self,
+        prior: SpfBelief,
+        c: Correction,
+        source: dict[str, Any],
+        bias_cov: FloatArray | None,
+        fix: Measurement | None,
     ) -> Update:
+        """The Update of one correction; ``fix`` None (odometry) or a vague fix never
+        counts toward or triggers a restart."""
         nis = float(c.nis[0])
         cfg = self.config
-        threshold, passed, rejected = gate(
-            nis, c.innovations.shape[1], cfg.gate_level, cfg.reject_outliers
+        counts = fix is not None and informative_fix(
+            fix.error.cov, prior.state.cov[:2, :2], cfg.restart_max_ratio
         )
-        posterior = (
-            prior
-            if rejected
-            else SpfBelief(Gaussian(c.means[0], c.covs[0]), prior.timestamp, bias_cov)
-        )
+        g = gate(nis, c.innovations.shape[1], cfg.gate_level, cfg.reject_outliers,
+                 prior.failed_run, cfg.restart_after, counts=counts)  # fmt: skip
+        if g.restart:
+            assert fix is not None
+            posterior = self.initialize(fix)
+        elif g.rejected:
+            posterior = SpfBelief(prior.state, prior.timestamp, prior.bias_cov, g.failed_run)
+        else:
+            posterior = SpfBelief(Gaussian(c.means[0], c.covs[0]), prior.timestamp, bias_cov,
+                                  g.failed_run)  # fmt: skip
         return Update(
             posterior=posterior,
             prior=prior,
             innovation=c.innovations[0],
             S=c.S[0],
             nis=nis,
-            chi2_threshold=threshold,
-            passed=passed,
-            rejected=rejected,
+            chi2_threshold=g.threshold,
+            passed=g.passed,
+            rejected=g.rejected,
             source=dict(source),
             log_likelihood=float(c.log_likelihood[0]),
+            restarted=g.restart,
         )
 
     # ---- raw moments (shared with the Gaussian-sum filter) -----------------------
@@ -290,6 +305,13 @@ class SigmaPointFilter:
             covs[i] = condition_covariance(covs[i], self.config.min_eigenvalue)
         nis, log_likelihood = innovation_stats(ys, Ss)
         return Correction(means, covs, ys, Ss, nis, log_likelihood)
+
+
+def start_heading(measurement: Measurement, heading: float | None) -> float:
+    """The heading a filter starts from: given, else the fix's matched image's, else 0."""
+    if heading is not None:
+        return float(heading)
+    return measurement.heading if measurement.heading is not None else 0.0
 
 
 def time_step(t_belief: float, t_new: float) -> float:

@@ -5,6 +5,8 @@ A belief is the filter's whole state at one timestamp; every step returns a new 
 error (``app.domain.error_model.persistence``): the filter cannot average it away, so
 it is carried beside the state and added to the reported position (``summary``,
 ``position``), never to the state the filter propagates.
+``failed_run`` counts the fixes in a row, up to this belief, that failed the chi-square
+test (what ``SpfConfig.restart_after`` compares against); a passing fix resets it.
 ``to_dict`` writes arrays with ``tolist()`` (Python's float repr round-trips), so
 ``from_dict(json.loads(json.dumps(b.to_dict())))`` gives bit-identical arrays.
 """
@@ -36,12 +38,14 @@ class SpfBelief:
     state: Gaussian
     timestamp: float
     bias_cov: FloatArray | None = None
+    failed_run: int = 0
 
     def __post_init__(self) -> None:
         if self.state.dim != STATE_DIM:
             raise ValueError(f"SPF state must be {STATE_DIM}-D, got {self.state.dim}")
         object.__setattr__(self, "timestamp", float(self.timestamp))
         object.__setattr__(self, "bias_cov", _bias(self.bias_cov))
+        object.__setattr__(self, "failed_run", _failed_run(self.failed_run))
 
     def summary(self) -> Gaussian:
         """The state with the persistent fix error added to its position block."""
@@ -50,17 +54,18 @@ class SpfBelief:
     def with_state(self, state: Gaussian, timestamp: float | None = None) -> SpfBelief:
         """A new state (same bias), at ``timestamp`` or this belief's time."""
         t = self.timestamp if timestamp is None else timestamp
-        return SpfBelief(state, t, self.bias_cov)
+        return SpfBelief(state, t, self.bias_cov, self.failed_run)
 
     def to_dict(self) -> dict[str, Any]:
         return {**_header("spf_belief"), "timestamp": self.timestamp, "state": self.state.to_dict(),
-                **_bias_dict(self.bias_cov)}  # fmt: skip
+                **_bias_dict(self.bias_cov), "failed_run": self.failed_run}  # fmt: skip
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SpfBelief:
         _check_header(d, "spf_belief")
         try:
-            return cls(Gaussian.from_dict(d["state"]), _timestamp(d), _bias_of(d))
+            return cls(Gaussian.from_dict(d["state"]), _timestamp(d), _bias_of(d),
+                       d.get("failed_run", 0))  # fmt: skip
         except (KeyError, TypeError, ValueError) as e:
             raise FilterStateError(f"broken spf_belief: {e!r}") from e
 
@@ -72,12 +77,14 @@ class GsfBelief:
     mixture: GaussianMixture
     timestamp: float
     bias_cov: FloatArray | None = None
+    failed_run: int = 0
 
     def __post_init__(self) -> None:
         if self.mixture.dim != STATE_DIM:
             raise ValueError(f"GSF mixands must be {STATE_DIM}-D, got {self.mixture.dim}")
         object.__setattr__(self, "timestamp", float(self.timestamp))
         object.__setattr__(self, "bias_cov", _bias(self.bias_cov))
+        object.__setattr__(self, "failed_run", _failed_run(self.failed_run))
 
     def summary(self) -> Gaussian:
         """The moment-matched Gaussian (circular heading mean), plus the persistent error."""
@@ -95,7 +102,7 @@ class GsfBelief:
 
     def with_mixture(self, mixture: GaussianMixture, timestamp: float | None = None) -> GsfBelief:
         t = self.timestamp if timestamp is None else timestamp
-        return GsfBelief(mixture, t, self.bias_cov)
+        return GsfBelief(mixture, t, self.bias_cov, self.failed_run)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -103,6 +110,7 @@ class GsfBelief:
             "timestamp": self.timestamp,
             "mixture": self.mixture.to_dict(),
             **_bias_dict(self.bias_cov),
+            "failed_run": self.failed_run,
         }
 
     @classmethod
@@ -113,7 +121,7 @@ class GsfBelief:
             mixture = GaussianMixture(
                 np.asarray(m["weights"]), np.asarray(m["means"]), np.asarray(m["covs"])
             )
-            return cls(mixture, _timestamp(d), _bias_of(d))
+            return cls(mixture, _timestamp(d), _bias_of(d), d.get("failed_run", 0))
         except (KeyError, TypeError, ValueError) as e:
             raise FilterStateError(f"broken gsf_belief: {e!r}") from e
 
@@ -134,6 +142,8 @@ class Update:
     chi2_threshold : chi-square(k) quantile at the configured gate level
     passed : nis <= chi2_threshold
     rejected : the fix was discarded (rejection on and the test failed)
+    restarted : the test failed ``restart_after`` times in a row and the posterior is a
+        fresh start from this fix (``prior`` still holds the lost track)
     source : the measurement's provenance dict (error model, traversal, bin, ...)
     log_likelihood : log p(z | z_1..k-1) under the filter's predictive density
     pair_nis : (J * L,) NIS of each (state mixand, measurement component) pair, GSF only
@@ -150,6 +160,7 @@ class Update:
     source: dict[str, Any] = field(default_factory=dict)
     log_likelihood: float = float("nan")
     pair_nis: FloatArray | None = None
+    restarted: bool = False
 
 
 def filter_state_to_dict(config: SpfConfig | GsfConfig, belief: Belief) -> dict[str, Any]:
@@ -204,6 +215,12 @@ def _bias(b: Any) -> FloatArray | None:
     if a.shape != (2, 2) or not np.all(np.isfinite(a)) or np.linalg.eigvalsh(a).min() < 0:
         raise ValueError(f"bias_cov must be a finite PSD 2 x 2 matrix, got {a.tolist()!r}")
     return a
+
+
+def _failed_run(n: Any) -> int:
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+        raise ValueError(f"failed_run must be an int >= 0, got {n!r}")
+    return int(n)
 
 
 def _bias_dict(b: FloatArray | None) -> dict[str, Any]:

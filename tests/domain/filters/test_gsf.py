@@ -145,7 +145,8 @@ def test_gsf_outlier_rejection(rng, reject: bool) -> None:
         b, Measurement(6.0, np.array([60.0, 100.0]), ERROR_MIXTURE.moment_matched(), ERROR_MIXTURE)
     )
     assert not upd.passed and upd.rejected is reject
-    assert (upd.posterior is upd.prior) is reject
+    assert (upd.posterior.mixture is upd.prior.mixture) is reject
+    assert upd.posterior.failed_run == 1
 
 
 def test_gsf_out_of_order() -> None:

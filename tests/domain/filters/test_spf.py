@@ -188,8 +188,9 @@ def test_outlier_rejection(reject: bool) -> None:
     assert upd.chi2_threshold == pytest.approx(9.2103, abs=1e-4)
     assert upd.rejected is reject
     assert upd.source == {"bin": 7}
+    assert upd.posterior.failed_run == upd.prior.failed_run + 1 == 1
     if reject:
-        assert upd.posterior is upd.prior
+        assert upd.posterior.state is upd.prior.state
     else:
         assert upd.posterior.state.mean[1] > 10.0
 
