@@ -53,7 +53,10 @@ class SpfConfig:
     under which position no longer depends on it); 0 never restarts. Only fixes whose
     rms error radius is at most ``restart_max_ratio`` times the track's predicted one
     count toward (or reset) the run.
-    ``min_eigenvalue`` floors P.
+    ``max_yaw_rate`` (rad/s, None: unbounded) projects the corrected yaw-rate mean onto
+    what the platform can do: one fix hundreds of metres off can otherwise wrench it
+    to 10-17 rad/s, a spin under which position no longer depends on it and no later
+    fix corrects it. ``min_eigenvalue`` floors P.
     """
 
     noise: ProcessNoise = field(default_factory=ProcessNoise)
@@ -65,10 +68,13 @@ class SpfConfig:
     reject_outliers: bool = False
     restart_after: int = 0
     restart_max_ratio: float = 10.0
+    max_yaw_rate: float | None = None
     min_eigenvalue: float = 1e-9
 
     def __post_init__(self) -> None:
         _check_positive(self, ("alpha", "min_eigenvalue", "restart_max_ratio"))
+        if self.max_yaw_rate is not None:
+            _check_positive(self, ("max_yaw_rate",))
         if not 0.0 < self.gate_level < 1.0:
             raise ValueError(f"gate_level must lie in (0, 1), got {self.gate_level!r}")
         k = self.restart_after
@@ -148,9 +154,11 @@ FILTER_PRESETS: dict[str, SpfConfig] = {
     "car": SpfConfig(
         noise=PROCESS_NOISE_PRESETS["car"],
         prior=InitialPrior(heading_std=0.3, speed_mean=10.0, speed_std=5.0, yaw_rate_std=0.2),
+        max_yaw_rate=1.0,  # a U-turn at walking pace; at 10 m/s, 1 g of lateral acceleration
     ),
     "pedestrian": SpfConfig(
         noise=PROCESS_NOISE_PRESETS["pedestrian"],
         prior=InitialPrior(heading_std=0.6, speed_mean=1.3, speed_std=1.0, yaw_rate_std=0.5),
+        max_yaw_rate=3.0,  # turning on the spot in about a second
     ),
 }

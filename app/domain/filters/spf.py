@@ -303,6 +303,10 @@ class SigmaPointFilter:
                 means[i], covs[i], ys[i], Ss[i] = ukf.x, ukf.P, ukf.y, ukf.S
         for i in range(n_meas):
             covs[i] = condition_covariance(covs[i], self.config.min_eigenvalue)
+        if self.config.max_yaw_rate is not None:
+            # estimate projection onto |theta_dot| <= max (the mean only; P unchanged)
+            bound = self.config.max_yaw_rate
+            means[:, YAW_RATE] = np.clip(means[:, YAW_RATE], -bound, bound)
         nis, log_likelihood = innovation_stats(ys, Ss)
         return Correction(means, covs, ys, Ss, nis, log_likelihood)
 

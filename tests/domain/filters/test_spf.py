@@ -298,3 +298,25 @@ def test_nis_and_credibility_consistent_on_simulated_ctrv(rng) -> None:
     assert np.mean(passed) == pytest.approx(0.99, abs=0.01)
     observed = [np.mean(levels_arr <= c) for c in DEFAULT_LEVELS]
     assert np.all(np.abs(np.subtract(observed, DEFAULT_LEVELS)) <= [0.04, 0.025, 0.01])
+
+
+@pytest.mark.parametrize("bound", [None, 1.0], ids=["unbounded", "car-bound"])
+def test_max_yaw_rate_keeps_a_wild_fix_from_spinning_the_filter(bound) -> None:
+    from dataclasses import replace
+
+    from app.domain.filters.config import FILTER_PRESETS
+
+    cfg = replace(FILTER_PRESETS["car"], max_yaw_rate=bound)
+    assert FILTER_PRESETS["car"].max_yaw_rate == 1.0
+    spf = SigmaPointFilter(cfg)
+    b = spf.initialize(Measurement(0.0, np.zeros(2), Gaussian(np.zeros(2), np.eye(2))), 0.0)
+    for k in range(1, 20):  # 10 m/s along +x, fixes every 0.1 s
+        b = spf.update(b, Measurement(0.1 * k, np.array([1.0 * k, 0.0]),
+                                      Gaussian(np.zeros(2), np.eye(2)))).posterior  # fmt: skip
+    # a fix 370 m to the side with a +-2 m model, as wrong-place fixes on the paper route
+    wild = Measurement(2.0, np.array([20.0, 370.0]), Gaussian(np.zeros(2), np.eye(2) * 4.0))
+    w = spf.update(b, wild).posterior.state.mean[4]
+    if bound is None:
+        assert abs(w) > 1.0  # what the bound exists for
+    else:
+        assert abs(w) <= 1.0
