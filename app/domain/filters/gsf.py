@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from app.domain.filters.config import GsfConfig
-from app.domain.filters.integrity import gate, informative_fix, innovation_stats
+from app.domain.filters.integrity import gate_update, innovation_stats
 from app.domain.filters.motion import (
     Odometry,
     position_of,
@@ -106,11 +106,8 @@ class GaussianSumFilter:
         log_evidence = _log_sum_exp(log_w)
         y, S, nis = _matched_innovation(np.exp(log_prior - _log_sum_exp(log_prior)), ys, Ss)
         cfg = self.config.spf
-        counts = fix is not None and informative_fix(
-            fix.error.cov, _position_cov(m), cfg.restart_max_ratio
-        )
-        g = gate(nis, ys.shape[1], cfg.gate_level, cfg.reject_outliers, prior.failed_run,
-                 cfg.restart_after, counts=counts)  # fmt: skip
+        g = gate_update(nis, ys.shape[1], cfg, prior.failed_run,
+                        None if fix is None else fix.error.cov, _position_cov(m))  # fmt: skip
         if g.restart:
             assert fix is not None
             posterior = self.initialize(fix)

@@ -5,11 +5,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.stats import chi2
 
 from app.domain.types import FloatArray
+
+if TYPE_CHECKING:
+    from app.domain.filters.config import SpfConfig
 
 
 @lru_cache(maxsize=64)
@@ -94,3 +98,20 @@ def gate(
     restart = bool(restart_after > 0 and run >= restart_after)
     return GateOutcome(threshold, passed, bool(reject and not passed and not restart),
                        0 if restart else run, restart)  # fmt: skip
+
+
+def gate_update(
+    nis: float,
+    dof: int,
+    config: SpfConfig,
+    failed_run: int,
+    fix_cov: FloatArray | None,
+    prior_position_cov: FloatArray,
+) -> GateOutcome:
+    """``gate`` with a filter's settings: ``fix_cov`` is the fix's error covariance (None
+    for odometry); the fix counts toward a restart only if ``informative_fix``."""
+    counts = fix_cov is not None and informative_fix(
+        fix_cov, prior_position_cov, config.restart_max_ratio
+    )
+    return gate(nis, dof, config.gate_level, config.reject_outliers, failed_run,
+                config.restart_after, counts)  # fmt: skip

@@ -19,7 +19,7 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from app.domain.filters.config import SpfConfig
-from app.domain.filters.integrity import gate, informative_fix, innovation_stats
+from app.domain.filters.integrity import gate_update, innovation_stats
 from app.domain.filters.motion import (
     HEADING,
     SPEED,
@@ -214,11 +214,8 @@ class SigmaPointFilter:
         counts toward or triggers a restart."""
         nis = float(c.nis[0])
         cfg = self.config
-        counts = fix is not None and informative_fix(
-            fix.error.cov, prior.state.cov[:2, :2], cfg.restart_max_ratio
-        )
-        g = gate(nis, c.innovations.shape[1], cfg.gate_level, cfg.reject_outliers,
-                 prior.failed_run, cfg.restart_after, counts=counts)  # fmt: skip
+        g = gate_update(nis, c.innovations.shape[1], cfg, prior.failed_run,
+                        None if fix is None else fix.error.cov, prior.state.cov[:2, :2])  # fmt: skip
         if g.restart:
             assert fix is not None
             posterior = self.initialize(fix)
