@@ -91,11 +91,21 @@ class SpfConfig:
 
 @dataclass(frozen=True, slots=True)
 class GsfConfig:
-    """Gaussian-sum filter settings: the per-mixand SPF plus pruning and reduction."""
+    """Gaussian-sum filter settings: the per-mixand SPF plus pruning and reduction.
+
+    ``temper_weights``: a fix whose error persists with share rho (lag-1 correlation of
+    consecutive fixes) adds its log-likelihood to the mixand weights scaled by
+    ``(1 - rho) / (1 + rho)``, the effective share of independent evidence in an AR(1)
+    stream. Untempered, a stream whose error repeats frame after frame hands the whole
+    weight to the narrowest measurement component within a few frames, whichever mode
+    is right (docs/filters.md). rho = 0 leaves the update exact; the mixands' Kalman
+    updates are never tempered.
+    """
 
     spf: SpfConfig = field(default_factory=SpfConfig)
     max_components: int = 2
     prune_threshold: float = 1e-4
+    temper_weights: bool = True
 
     def __post_init__(self) -> None:
         if int(self.max_components) != self.max_components or self.max_components < 1:

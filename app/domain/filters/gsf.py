@@ -102,8 +102,9 @@ class GaussianSumFilter:
         Ss = np.concatenate([c.S for c in pairs])
         with np.errstate(divide="ignore"):
             log_prior = (np.log(m.weights)[:, None] + np.log(gammas)[None, :]).reshape(-1)
-        log_w = log_prior + np.concatenate([c.log_likelihood for c in pairs])
-        log_evidence = _log_sum_exp(log_w)
+        log_lik = np.concatenate([c.log_likelihood for c in pairs])
+        log_evidence = _log_sum_exp(log_prior + log_lik)  # reported untempered
+        log_w = log_prior + self._evidence_share(fix) * log_lik
         y, S, nis = _matched_innovation(np.exp(log_prior - _log_sum_exp(log_prior)), ys, Ss)
         cfg = self.config.spf
         g = gate_update(nis, ys.shape[1], cfg, prior.failed_run,
@@ -114,7 +115,7 @@ class GaussianSumFilter:
         elif g.rejected:
             posterior = GsfBelief(prior.mixture, prior.timestamp, prior.bias_cov, g.failed_run)
         else:
-            w, x, P = self._condense(np.exp(log_w - log_evidence), means, covs)
+            w, x, P = self._condense(np.exp(log_w - _log_sum_exp(log_w)), means, covs)
             posterior = GsfBelief(GaussianMixture(w, x, P), prior.timestamp, bias_cov,
                                   g.failed_run)  # fmt: skip
         return Update(
@@ -131,6 +132,14 @@ class GaussianSumFilter:
             pair_nis=np.concatenate([c.nis for c in pairs]),
             restarted=g.restart,
         )
+
+    def _evidence_share(self, fix: Measurement | None) -> float:
+        """(1 - rho) / (1 + rho) for a fix with persistent share rho when tempering; 1
+        otherwise (and for odometry)."""
+        if fix is None or not self.config.temper_weights:
+            return 1.0
+        rho = fix.persistent_fraction
+        return (1.0 - rho) / (1.0 + rho)
 
     def _condense(
         self, weights: FloatArray, means: FloatArray, covs: FloatArray

@@ -90,6 +90,54 @@ def test_pair_weights_follow_the_paper(rng) -> None:
     assert upd.pair_nis.shape == (6,)
 
 
+@pytest.mark.parametrize("temper", [True, False], ids=["tempered", "untempered"])
+def test_persistent_fixes_temper_the_weight_evidence(temper: bool) -> None:
+    # rho = 0.5: consecutive fixes carry (1 - rho) / (1 + rho) = 1/3 of independent
+    # evidence about which mixand is right; the Kalman updates use the white part
+    cfg = GsfConfig(spf=CONSISTENT, max_components=6, prune_threshold=0.0, temper_weights=temper)
+    gsf = GaussianSumFilter(cfg)
+    prior = GsfBelief(
+        GaussianMixture(
+            np.array([0.7, 0.3]),
+            np.array([[0.0, 0.0, 0.1, 10.0, 0.0], [3.0, -1.0, 0.2, 9.0, 0.01]]),
+            np.stack(
+                [np.diag([4.0, 4.0, 0.01, 1.0, 0.001]), np.diag([2.0, 5.0, 0.02, 2.0, 0.002])]
+            ),
+        ),
+        1.0,
+    )
+    z = np.array([2.0, 1.0])
+    fix = Measurement(1.0, z, ERROR_MIXTURE.moment_matched(), ERROR_MIXTURE,
+                      persistent_fraction=0.5)  # fmt: skip
+    upd = gsf.update(prior, fix)
+    share = 1.0 / 3.0 if temper else 1.0
+    log_w, log_ev = [], []
+    for j in range(2):
+        c = gsf.spf.correct(prior.mixture.means[j], prior.mixture.covs[j],
+                            z - ERROR_MIXTURE.means, 0.5 * ERROR_MIXTURE.covs)  # fmt: skip
+        for comp in range(3):
+            base = np.log(prior.mixture.weights[j] * ERROR_MIXTURE.weights[comp])
+            log_w.append(base + share * c.log_likelihood[comp])
+            log_ev.append(base + c.log_likelihood[comp])
+    w = np.exp(np.array(log_w) - np.max(log_w))
+    np.testing.assert_allclose(upd.posterior.mixture.weights, w / w.sum(), rtol=1e-10)
+    # the reported predictive likelihood is never tempered
+    assert upd.log_likelihood == pytest.approx(np.log(np.sum(np.exp(log_ev))), abs=1e-10)
+
+
+def test_tempering_leaves_independent_fixes_exact(rng) -> None:
+    on, off = GaussianSumFilter(GsfConfig(spf=CONSISTENT)), GaussianSumFilter(
+        GsfConfig(spf=CONSISTENT, temper_weights=False)
+    )
+    truth, heading = initial_truth(rng, CONSISTENT)
+    b_on = b_off = on.initialize(mixture_fix(rng, 0.0, truth[:2], ERROR_MIXTURE), heading)
+    for k in range(1, 20):
+        truth = step_truth(rng, truth, 0.5, CONSISTENT)
+        m = mixture_fix(rng, 0.5 * k, truth[:2], ERROR_MIXTURE)
+        b_on, b_off = on.update(b_on, m).posterior, off.update(b_off, m).posterior
+        assert b_on.to_dict() == b_off.to_dict()
+
+
 @pytest.mark.parametrize("max_components", [1, 2, 4], ids=lambda n: f"N={n}")
 def test_weights_normalised_and_covariances_psd_over_many_updates(rng, max_components: int) -> None:
     gsf = GaussianSumFilter(GsfConfig(spf=CONSISTENT, max_components=max_components))
