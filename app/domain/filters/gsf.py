@@ -24,7 +24,13 @@ from app.domain.filters.motion import (
     state_residual,
 )
 from app.domain.filters.reduction import moment_match, prune, reduce_mixture
-from app.domain.filters.spf import MeasurementFn, SigmaPointFilter, start_heading, time_step
+from app.domain.filters.spf import (
+    MeasurementFn,
+    SigmaPointFilter,
+    restart_heading,
+    start_heading,
+    time_step,
+)
 from app.domain.filters.state import GsfBelief, Update
 from app.domain.types import FloatArray, GaussianMixture, Measurement
 
@@ -111,7 +117,7 @@ class GaussianSumFilter:
                         None if fix is None else fix.error.cov, _position_cov(m))  # fmt: skip
         if g.restart:
             assert fix is not None
-            posterior = self.initialize(fix)
+            posterior = self.initialize(fix, restart_heading(fix, prior.summary().mean))
         elif g.rejected:
             posterior = GsfBelief(prior.mixture, prior.timestamp, prior.bias_cov, g.failed_run)
         else:

@@ -218,7 +218,8 @@ class SigmaPointFilter:
                         None if fix is None else fix.error.cov, prior.state.cov[:2, :2])  # fmt: skip
         if g.restart:
             assert fix is not None
-            posterior = self.initialize(fix)
+            # without the matched image's heading, the lost track's beats a constant 0
+            posterior = self.initialize(fix, restart_heading(fix, prior.state.mean))
         elif g.rejected:
             posterior = SpfBelief(prior.state, prior.timestamp, prior.bias_cov, g.failed_run)
         else:
@@ -313,6 +314,12 @@ def start_heading(measurement: Measurement, heading: float | None) -> float:
     if heading is not None:
         return float(heading)
     return measurement.heading if measurement.heading is not None else 0.0
+
+
+def restart_heading(fix: Measurement, lost_state: FloatArray) -> float | None:
+    """Heading for a track-loss restart: the fix's own (None: initialize takes it),
+    else the lost track's estimate."""
+    return None if fix.heading is not None else float(lost_state[HEADING])
 
 
 def time_step(t_belief: float, t_new: float) -> float:

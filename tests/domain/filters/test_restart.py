@@ -116,11 +116,19 @@ def test_odometry_neither_counts_nor_resets_the_run() -> None:
     assert u.posterior.failed_run == 1 and not u.restarted
 
 
-def test_restart_without_a_heading_starts_from_zero() -> None:
-    spf = SigmaPointFilter(SpfConfig(restart_after=1))
-    b = _driving(spf)
-    u = spf.update(b, _fix(6.0, 500.0, 200.0, heading=None))
-    assert u.restarted and u.posterior.state.mean[HEADING] == 0.0
+@pytest.mark.parametrize("kind", ["spf", "gsf"])
+def test_restart_without_a_heading_keeps_the_lost_tracks(kind: str) -> None:
+    spf_cfg = SpfConfig(restart_after=1)
+    flt = SigmaPointFilter(spf_cfg) if kind == "spf" else GaussianSumFilter(GsfConfig(spf=spf_cfg))
+    b = flt.initialize(_fix(0.0, 0.0, heading=1.2))
+    for k in range(1, 6):  # along the 1.2 rad direction at 10 m/s
+        xy = 10.0 * k * np.array([np.cos(1.2), np.sin(1.2)])
+        b = flt.update(b, _fix(float(k), *xy, heading=1.2)).posterior
+    u = flt.update(b, _fix(6.0, 500.0, 200.0, heading=None))
+    lost = u.prior.summary().mean[HEADING]  # the lost track's, predicted to the fix
+    assert u.restarted
+    assert u.posterior.summary().mean[HEADING] == pytest.approx(lost, abs=1e-9)
+    assert abs(lost - 1.2) < 0.1
 
 
 def test_failed_run_round_trips_and_old_states_read_as_zero() -> None:
