@@ -227,22 +227,21 @@ def _error_model_args(s: argparse.ArgumentParser) -> None:
                    default="pair_kind", help="what besides n_kpm the models condition on")  # fmt: skip
     s.add_argument("--records", choices=["winners", "pairs"], default="winners",
                    help="winners: each frame's best pair among all other traversals (as served); pairs: every pair")  # fmt: skip
-    s.add_argument("--pair-stride", type=_positive_int, default=1,
+    s.add_argument("--pair-stride", type=_int_at_least(1), default=1,
                    help="record every N-th frame of each query traversal (long traversals)")  # fmt: skip
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def _int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: an int >= ``low``."""
 
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
 
-def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+    parse.__name__ = "int"  # argparse names the type in "invalid int value: ..."
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -312,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="filters: do not fuse fixes that fail the chi-square gate (off, as in the paper)",
     )  # fmt: skip
     s.add_argument(
-        "--restart-after", type=_non_negative_int, default=None, metavar="K",
+        "--restart-after", type=_int_at_least(0), default=None, metavar="K",
         help="filters: restart from the fix that makes K in a row fail the gate (default: "
         "the service's, filters.config.RESTART_AFTER; 0: never, the paper's filters)",
     )  # fmt: skip

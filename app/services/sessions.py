@@ -131,6 +131,8 @@ class SessionService:
     ) -> tuple[SessionRecord, dict[str, Any]]:
         """Fuse one fix; returns the new record and the reply's posterior summary."""
         out: dict[str, Any] = {}
+        if heading is not None:  # what the filter (re)starts from
+            measurement = replace(measurement, heading=heading)
 
         def mutate(old: SessionRecord) -> SessionRecord:
             _check_order(old, measurement.timestamp)
@@ -139,15 +141,11 @@ class SessionService:
             flt = self._filter(config)
             if odometry is not None and belief is not None:
                 belief = flt.update_odometry(belief, odometry).posterior  # type: ignore[arg-type]
-            if heading is not None:
-                measurement_h = replace(measurement, heading=heading)
-            else:
-                measurement_h = measurement
             if belief is None or (gap is not None and gap > self.defaults.max_gap_s):
-                posterior = flt.initialize(measurement_h)
+                posterior = flt.initialize(measurement)
                 update = None
             else:
-                update = flt.update(belief, measurement_h)  # type: ignore[arg-type]
+                update = flt.update(belief, measurement)  # type: ignore[arg-type]
                 posterior = update.posterior
             restarted = update is None or update.restarted
             out.update(summarize(posterior, update, restarted=restarted, fix=fix))

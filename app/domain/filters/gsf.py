@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from app.domain.filters.config import GsfConfig
+from app.domain.filters.credibility import position_marginal_mixture
 from app.domain.filters.integrity import gate_update, innovation_stats
 from app.domain.filters.motion import (
     Odometry,
@@ -114,7 +115,8 @@ class GaussianSumFilter:
         y, S, nis = _matched_innovation(np.exp(log_prior - _log_sum_exp(log_prior)), ys, Ss)
         cfg = self.config.spf
         g = gate_update(nis, ys.shape[1], cfg, prior.failed_run,
-                        None if fix is None else fix.error.cov, _position_cov(m))  # fmt: skip
+                        None if fix is None else fix.error.cov,
+                        position_marginal_mixture(m).moment_matched().cov)  # fmt: skip
         if g.restart:
             assert fix is not None
             posterior = self.initialize(fix, restart_heading(fix, prior.summary().mean))
@@ -162,12 +164,6 @@ def error_mixture_of(measurement: Measurement) -> GaussianMixture:
     if measurement.error_mixture is not None:
         return measurement.error_mixture
     return GaussianMixture.single(measurement.error)
-
-
-def _position_cov(m: GaussianMixture) -> FloatArray:
-    """(2, 2) covariance of the mixture's position marginal (moment-matched)."""
-    _, cov = moment_match(m.weights, m.means[:, :2], m.covs[:, :2, :2])
-    return cov
 
 
 def _log_sum_exp(a: FloatArray) -> float:

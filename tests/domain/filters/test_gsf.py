@@ -57,10 +57,9 @@ def test_one_component_gsf_equals_spf(rng) -> None:
         b_spf, b_gsf = u_spf.posterior, u_gsf.posterior
 
 
-def test_pair_weights_follow_the_paper(rng) -> None:
-    cfg = GsfConfig(spf=CONSISTENT, max_components=6, prune_threshold=0.0)
-    gsf = GaussianSumFilter(cfg)
-    prior = GsfBelief(
+def two_mixand_prior() -> GsfBelief:
+    """A 0.7 / 0.3 state mixture at t = 1 s, the mixands 3 m apart."""
+    return GsfBelief(
         GaussianMixture(
             np.array([0.7, 0.3]),
             np.array([[0.0, 0.0, 0.1, 10.0, 0.0], [3.0, -1.0, 0.2, 9.0, 0.01]]),
@@ -70,6 +69,12 @@ def test_pair_weights_follow_the_paper(rng) -> None:
         ),
         1.0,
     )
+
+
+def test_pair_weights_follow_the_paper(rng) -> None:
+    cfg = GsfConfig(spf=CONSISTENT, max_components=6, prune_threshold=0.0)
+    gsf = GaussianSumFilter(cfg)
+    prior = two_mixand_prior()
     z = np.array([2.0, 1.0])
     upd = gsf.update(prior, Measurement(1.0, z, ERROR_MIXTURE.moment_matched(), ERROR_MIXTURE))
     expected = []
@@ -96,16 +101,7 @@ def test_persistent_fixes_temper_the_weight_evidence(temper: bool) -> None:
     # evidence about which mixand is right; the Kalman updates use the white part
     cfg = GsfConfig(spf=CONSISTENT, max_components=6, prune_threshold=0.0, temper_weights=temper)
     gsf = GaussianSumFilter(cfg)
-    prior = GsfBelief(
-        GaussianMixture(
-            np.array([0.7, 0.3]),
-            np.array([[0.0, 0.0, 0.1, 10.0, 0.0], [3.0, -1.0, 0.2, 9.0, 0.01]]),
-            np.stack(
-                [np.diag([4.0, 4.0, 0.01, 1.0, 0.001]), np.diag([2.0, 5.0, 0.02, 2.0, 0.002])]
-            ),
-        ),
-        1.0,
-    )
+    prior = two_mixand_prior()
     z = np.array([2.0, 1.0])
     fix = Measurement(1.0, z, ERROR_MIXTURE.moment_matched(), ERROR_MIXTURE,
                       persistent_fraction=0.5)  # fmt: skip
@@ -126,8 +122,9 @@ def test_persistent_fixes_temper_the_weight_evidence(temper: bool) -> None:
 
 
 def test_tempering_leaves_independent_fixes_exact(rng) -> None:
-    on, off = GaussianSumFilter(GsfConfig(spf=CONSISTENT)), GaussianSumFilter(
-        GsfConfig(spf=CONSISTENT, temper_weights=False)
+    on, off = (
+        GaussianSumFilter(GsfConfig(spf=CONSISTENT)),
+        GaussianSumFilter(GsfConfig(spf=CONSISTENT, temper_weights=False)),
     )
     truth, heading = initial_truth(rng, CONSISTENT)
     b_on = b_off = on.initialize(mixture_fix(rng, 0.0, truth[:2], ERROR_MIXTURE), heading)
