@@ -124,7 +124,10 @@ def _error_model_config(args: argparse.Namespace) -> Any:
 
     cfg = ErrorModelConfig()
     grouping = None if args.grouping == "none" else args.grouping
-    return replace(cfg, fit_on=args.fit_on, grouping=grouping, records=args.records)
+    return replace(
+        cfg, fit_on=args.fit_on, grouping=grouping, records=args.records,
+        pair_correlation=args.pair_correlation,
+    )  # fmt: skip
 
 
 def cmd_build_error_models(args: argparse.Namespace) -> int:
@@ -227,8 +230,20 @@ def _error_model_args(s: argparse.ArgumentParser) -> None:
                    default="pair_kind", help="what besides n_kpm the models condition on")  # fmt: skip
     s.add_argument("--records", choices=["winners", "pairs"], default="winners",
                    help="winners: each frame's best pair among all other traversals (as served); pairs: every pair")  # fmt: skip
+    s.add_argument("--pair-correlation", type=_fraction_or_auto, default=None, metavar="RHO|auto",
+                   help="share of the error shared by a traversal pair's records, for the shrinkage (auto: estimated; 0: records independent)")  # fmt: skip
     s.add_argument("--pair-stride", type=_int_at_least(1), default=1,
                    help="record every N-th frame of each query traversal (long traversals)")  # fmt: skip
+
+
+def _fraction_or_auto(text: str) -> float | None:
+    """An argparse type: "auto" (None) or a number in [0, 1]."""
+    if text == "auto":
+        return None
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or in [0, 1], got {text}")
+    return value
 
 
 def _int_at_least(low: int) -> Callable[[str], int]:

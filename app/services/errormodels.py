@@ -28,7 +28,7 @@ from app.domain.condition import ConditionClassifier, image_statistics
 from app.domain.error_model.base import Uncertainty
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.evaluate import score_records
-from app.domain.error_model.fit import fit_error_models, fit_traversal
+from app.domain.error_model.fit import fit_error_models, fit_traversal, resolved
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
 from app.services.crossval import (
@@ -217,6 +217,7 @@ def fit_models(
     traversal's winners instead (its ``data.borrowed`` says so): it is served only in
     the rare case it wins, and then it wins the way the others do.
     """
+    config = resolved(config, records)  # one pair correlation for all, borrowed ones too
     ok = records.only_ok()
     keys = ok.db_traversal if config.fit_on == "db" else ok.query_traversal
     own = [t for t in database if int((keys == t).sum()) >= MIN_OWN_FIXES]
@@ -468,6 +469,8 @@ def _meta(
         "n_fixed_records": int(records.ok.sum()),
         "pair_stride": ws.stride,
         "config": config.to_dict(),
+        # the fitted one (config's None = estimated from the records)
+        "pair_correlation": next(iter(models.values())).config.pair_correlation,
         "build_seconds": round(seconds, 1),
         "calibration": {"method": "leave one database traversal out", "per_traversal": summary},
         "reliability_png": "reliability.png" if check else None,

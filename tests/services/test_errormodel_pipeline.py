@@ -59,6 +59,10 @@ def test_a_strided_build_commits_a_version_that_says_so(tiny: Path) -> None:
     assert now is not None and before is not None and now.version != before.version
     assert now.meta["pair_stride"] == 2 and now.meta["n_records"] > 0
     assert now.meta["config"]["records"] == "winners"  # the default
+    assert now.meta["config"]["pair_correlation"] is None  # estimated ...
+    rho = now.meta["pair_correlation"]  # ... and the estimate recorded
+    assert 0.0 <= rho <= 1.0
+    assert all(m.config.pair_correlation == rho for m in now.models.values())
 
 
 def test_evaluate_calibration_cli_prints_the_documented_shape(tiny: Path) -> None:

@@ -39,6 +39,11 @@ class ErrorModelConfig:
         (another lane, another condition) and so overstate the error of the winners.
     shrinkage_strength : kappa, in pseudo-records: a group cell with n own records
         gives them weight n / (n + kappa) and borrows the rest (see ``fit.py``)
+    pair_correlation : rho, the share of the error variance shared by all records of
+        one (query, database) traversal pair; n own records from pairs of n_p records
+        count as sum n_p / (1 + (n_p - 1) rho) independent ones in the shrinkage.
+        None (default): estimated from the records when fitting (``fit.pair_correlation``)
+        and stored resolved; 0: records independent (files from before the option)
     gmm : None skips the GMM (Gaussian model only)
     """
 
@@ -50,6 +55,7 @@ class ErrorModelConfig:
     records: str = "winners"
     grouping: str | None = "pair_kind"
     shrinkage_strength: float = 10.0
+    pair_correlation: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "levels", tuple(float(c) for c in check_levels(self.levels)))
@@ -60,6 +66,8 @@ class ErrorModelConfig:
         check_grouping(self.grouping)
         if self.shrinkage_strength < 0:
             raise ValueError("shrinkage_strength must be >= 0")
+        if self.pair_correlation is not None and not 0.0 <= self.pair_correlation <= 1.0:
+            raise ValueError(f"pair_correlation must be in [0, 1], got {self.pair_correlation}")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -71,6 +79,7 @@ class ErrorModelConfig:
             "records": self.records,
             "grouping": self.grouping,
             "shrinkage_strength": self.shrinkage_strength,
+            "pair_correlation": self.pair_correlation,
         }
 
     @classmethod
@@ -85,8 +94,14 @@ class ErrorModelConfig:
                 records=d.get("records", "pairs"),  # files from before the option
                 grouping=d["grouping"],
                 shrinkage_strength=float(d["shrinkage_strength"]),
+                # files from before the option were fitted with independent records
+                pair_correlation=_optional_float(d.get("pair_correlation", 0.0)),
             )
         except KeyError as exc:
             raise ErrorModelFormatError(f"config: missing field {exc.args[0]!r}") from exc
         except (TypeError, ValueError) as exc:
             raise ErrorModelFormatError(f"config: {exc}") from exc
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)

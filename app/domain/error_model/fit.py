@@ -25,8 +25,23 @@ For traversal m (its *key*: the database traversal, or the query traversal with
   traversals, which is what lines up the error scale of the pairs a model serves.
   (F_group includes m's own records of g: standard partial pooling.)
 
+**Records come in pairs, not one by one.** The records of one (query, database)
+traversal pair share that pair's offset (lane, map misalignment), so n of them carry
+far less than n records' worth of evidence about the key's next pair. ``n_o`` above
+is therefore an *effective* count: with the pair correlation rho (the intra-class
+correlation of the error between pairs, ``pair_correlation``) a pair with ``n_p``
+records counts ``n_p / (1 + (n_p - 1) rho)`` (the survey-sampling design effect; at
+most 1 / rho per pair). ``n_g`` stays a record count: the group cell already spans
+the pairs of every key, and what it is weighed against is the key's pooled bin, of
+other pair kinds; discounting it would move weight to that other kind (on the full
+preset it did: snow's Gaussian ECE 8.4 -> 11.7 %). Without it, 17 records of one cross-lane pair were
+69 % of a cell (full `paper` preset: sunny_2's top bin, where the held-out sunny
+queries land, took its 3.6 m lane offset from them); with it they are 25 %.
+rho is estimated once per fit from the records (:func:`pair_correlation`) unless the
+config fixes it; 0 is the independent-records reading of files from before it.
+
 kappa (``shrinkage_strength``, default 10 pseudo-records) only matters for cells
-with fewer than ~100 own records. It trades the sampling noise of a small cell
+with fewer than ~100 effective own records. It trades the sampling noise of a small cell
 against the bias of borrowing another pair kind's scale; on synthetic setups where
 the kinds differ 4x in scale, kappa = 50 leaked that scale into sparse cells (ECE
 7-13 %) while kappa = 5-10 stayed at the sampling-noise level (2-5 %).
@@ -35,6 +50,7 @@ the kinds differ 4x in scale, kappa = 50 leaked that scale into sparse cells (EC
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import numpy.typing as npt
@@ -51,16 +67,89 @@ from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
 from app.domain.types import FloatArray
 
-__all__ = ["ErrorModelConfig", "fit_error_models", "fit_traversal", "shrunk_cell"]
+__all__ = [
+    "ErrorModelConfig",
+    "effective_count",
+    "fit_error_models",
+    "fit_traversal",
+    "pair_correlation",
+    "resolved",
+    "shrunk_cell",
+]
+
+MIN_PAIR_RECORDS = 20  # a pair needs this many fixes to enter the correlation estimate
 
 
-def _lam(n: int, kappa: float) -> float:
-    if n == 0:
+def _lam(n: float, kappa: float) -> float:
+    if n <= 0:
         return 0.0
     return n / (n + kappa)
 
 
-def shrunk_cell(own: FloatArray, group: FloatArray, pooled: FloatArray, kappa: float) -> CellSample:
+def pair_ids(records: ErrorRecords) -> npt.NDArray[np.str_]:
+    """One label per record naming its (query, database) traversal pair."""
+    return np.char.add(np.char.add(records.query_traversal, "\x1f"), records.db_traversal)
+
+
+def effective_count(pairs: npt.NDArray[np.str_], rho: float) -> float:
+    """Independent-record equivalent of records grouped into pairs (design effect).
+
+    A pair of n_p records with intra-pair correlation rho counts
+    n_p / (1 + (n_p - 1) rho): n_p when rho = 0, 1 when rho = 1.
+    """
+    if pairs.size == 0:
+        return 0.0
+    _, n = np.unique(pairs, return_counts=True)
+    return float(np.sum(n / (1.0 + (n - 1.0) * rho)))
+
+
+def pair_correlation(records: ErrorRecords, min_records: int = MIN_PAIR_RECORDS) -> float:
+    """Share of the ego-frame error variance that lies between traversal pairs.
+
+    Robust one-way intra-class correlation over the pairs with at least
+    ``min_records`` fixes: between = the count-weighted variance of the pairs' median
+    errors, within = the count-weighted mean of their squared MADs (x 1.4826), both
+    summed over the two axes; rho = between / (between + within). Medians and MADs keep
+    the few wrong-place fixes (hundreds of metres) from deciding it. 0 when fewer than
+    two pairs qualify (nothing to compare).
+    """
+    ok = records.only_ok()
+    pairs = pair_ids(ok)
+    labels, counts = np.unique(pairs, return_counts=True)
+    centers, spreads, weights = [], [], []
+    for label, n in zip(labels, counts, strict=True):
+        if n < min_records:
+            continue
+        e = ok.err_ego[pairs == label]
+        m = np.median(e, axis=0)
+        centers.append(m)
+        spreads.append((1.4826 * np.median(np.abs(e - m), axis=0)) ** 2)
+        weights.append(float(n))
+    if len(centers) < 2:
+        return 0.0
+    c, w = np.asarray(centers), np.asarray(weights)
+    between = float(
+        np.sum(np.average((c - np.average(c, axis=0, weights=w)) ** 2, axis=0, weights=w))
+    )
+    within = float(np.sum(np.average(np.asarray(spreads), axis=0, weights=w)))
+    total = between + within
+    return between / total if total > 0 else 0.0
+
+
+def resolved(config: ErrorModelConfig, records: ErrorRecords) -> ErrorModelConfig:
+    """``config`` with its pair correlation estimated from ``records`` when unset."""
+    if config.pair_correlation is not None:
+        return config
+    return replace(config, pair_correlation=round(pair_correlation(records), 4))
+
+
+def shrunk_cell(
+    own: FloatArray,
+    group: FloatArray,
+    pooled: FloatArray,
+    kappa: float,
+    n_own: float | None = None,
+) -> CellSample:
     """The weighted sample of a group cell (module docstring).
 
     Parameters
@@ -69,8 +158,10 @@ def shrunk_cell(own: FloatArray, group: FloatArray, pooled: FloatArray, kappa: f
     group : (n_g, 2) this group's errors in the bin's n_kpm range, from every key
     pooled : (n_p, 2) the key's errors in the bin, every group (n_p >= 1)
     kappa : prior strength in pseudo-records
+    n_own : effective count of ``own`` (default: its size, records independent; see
+        :func:`effective_count`)
     """
-    lam_o = _lam(own.shape[0], kappa)
+    lam_o = _lam(own.shape[0] if n_own is None else n_own, kappa)
     lam_g = _lam(group.shape[0], kappa)
     parts = [(own, lam_o), (group, (1.0 - lam_o) * lam_g), (pooled, (1.0 - lam_o) * (1.0 - lam_g))]
     parts = [(d, w) for d, w in parts if d.shape[0] > 0 and w > 0.0]
@@ -87,6 +178,8 @@ def _cells(
     groups: Sequence[str],
     n_bins: int,
     kappa: float,
+    pairs: npt.NDArray[np.str_],
+    rho: float,
 ) -> dict[str, list[CellSample]]:
     """Cells of one key: pooled plus one per group, each a list over bins."""
     out: dict[str, list[CellSample]] = {POOLED: [], **{g: [] for g in groups}}
@@ -96,7 +189,9 @@ def _cells(
         out[POOLED].append(CellSample.unweighted(pooled))
         for g in groups:
             in_g = in_b & (labels == g)
-            out[g].append(shrunk_cell(delta[in_g & own], delta[in_g], pooled, kappa))
+            mine = in_g & own
+            n_own = effective_count(pairs[mine], rho)
+            out[g].append(shrunk_cell(delta[mine], delta[in_g], pooled, kappa, n_own=n_own))
     return out
 
 
@@ -137,6 +232,8 @@ def fit_traversal(
     records: ErrorRecords, key: str, config: ErrorModelConfig, fitted_at: str | None = None
 ) -> TraversalErrorModel:
     """The model of one traversal ``key`` (see :func:`fit_error_models`)."""
+    config = resolved(config, records)
+    assert config.pair_correlation is not None
     ok = records.only_ok()
     keys = ok.db_traversal if config.fit_on == "db" else ok.query_traversal
     own = keys == key
@@ -147,7 +244,7 @@ def fit_traversal(
     groups = [str(g) for g in np.unique(labels) if g] if config.grouping else []
     cells = _cells(
         ok.err_ego, binning.indices(ok.n_kpm), own, labels, groups, binning.n_bins,
-        config.shrinkage_strength,
+        config.shrinkage_strength, pair_ids(ok), config.pair_correlation,
     )  # fmt: skip
     levels = np.asarray(config.levels)
     gaussian = GaussianErrorModel(
@@ -190,7 +287,7 @@ def fit_error_models(
         fitted on the records whose database is m, with ``"query"`` on those whose
         query is m
     """
-    config = config or ErrorModelConfig()
+    config = resolved(config or ErrorModelConfig(), records)  # one rho for every key
     if traversals is None:
         ok = records.only_ok()
         traversals = sorted(

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,12 @@ from app.domain.error_model.base import POOLED
 from app.domain.error_model.binning import BinningConfig
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.evaluate import score_records
-from app.domain.error_model.fit import fit_error_models, shrunk_cell
+from app.domain.error_model.fit import (
+    effective_count,
+    fit_error_models,
+    pair_correlation,
+    shrunk_cell,
+)
 from app.domain.error_model.groups import CROSS_CONDITION, SAME_CONDITION, group_of
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.synthetic import synthetic_records
@@ -147,6 +154,83 @@ def test_shrinkage_weights() -> None:
     np.testing.assert_allclose(cell.weights[30:230].sum(), (1 - lam_o) * lam_g)
     np.testing.assert_allclose(cell.weights[230:].sum(), (1 - lam_o) * (1 - lam_g))
     assert shrunk_cell(own, group, pooled, kappa=0.0).weights[:30].sum() == pytest.approx(1.0)
+
+
+def test_shrinkage_takes_an_effective_own_count() -> None:
+    own, group, pooled = np.zeros((30, 2)), np.ones((200, 2)), np.full((100, 2), 2.0)
+    cell = shrunk_cell(own, group, pooled, kappa=30.0, n_own=3.0)
+    assert cell.shrinkage == pytest.approx(3 / 33)
+    np.testing.assert_allclose(cell.weights[30:230].sum(), (1 - 3 / 33) * 200 / 230)
+
+
+def test_effective_count_is_the_design_effect_per_pair() -> None:
+    pairs = np.array(["a"] * 10 + ["b"] * 5 + ["c"])
+    assert effective_count(pairs, 0.0) == 16.0
+    assert effective_count(pairs, 1.0) == pytest.approx(3.0)  # one per pair
+    assert effective_count(pairs, 0.25) == pytest.approx(10 / 3.25 + 5 / 2.0 + 1.0)
+    assert effective_count(pairs[:0], 0.5) == 0.0
+
+
+def clustered_records(
+    rng: np.random.Generator, n_pairs: int, per_pair: int, between: float, within: float
+) -> ErrorRecords:
+    """Each (query, database) pair adds its own offset ~ N(0, between) to N(0, within)."""
+    offsets = rng.normal(size=(n_pairs, 2)) * np.sqrt(between)
+    err = np.repeat(offsets, per_pair, axis=0) + rng.normal(size=(n_pairs * per_pair, 2)) * np.sqrt(
+        within
+    )
+    n = n_pairs * per_pair
+    return ErrorRecords(
+        n_kpm=rng.integers(50, 500, n),
+        err_ego=err,
+        db_traversal=np.repeat([f"db{i % 3}" for i in range(n_pairs)], per_pair),
+        query_traversal=np.repeat([f"q{i}" for i in range(n_pairs)], per_pair),
+        db_condition=np.full(n, "day"),
+        query_condition=np.full(n, "day"),
+        status=np.full(n, "ok"),
+    )
+
+
+@pytest.mark.parametrize("between", [0.0, 1.0, 3.0])
+def test_pair_correlation_recovers_the_between_pair_share(between: float) -> None:
+    rec = clustered_records(np.random.default_rng(4), 60, 200, between, 1.0)
+    assert pair_correlation(rec) == pytest.approx(between / (between + 1.0), abs=0.08)
+
+
+def test_pair_correlation_needs_two_pairs_with_enough_fixes() -> None:
+    rec = clustered_records(np.random.default_rng(5), 2, 200, 1.0, 1.0)
+    assert pair_correlation(rec.select(rec.query_traversal == "q0")) == 0.0
+    assert pair_correlation(rec, min_records=500) == 0.0
+
+
+def test_a_few_records_of_one_odd_pair_do_not_dominate_a_cell(rng: np.random.Generator) -> None:
+    # database "a" has 1 m same-condition errors from many pairs across traversals, and
+    # 20 records of one pair that sit 5 m off: with records counted one by one they are
+    # 2/3 of a's cell; counted as what they are (one pair) they are a small share
+    n = 4000
+    pair = rng.integers(0, 20, n)
+    err = rng.normal(size=(n, 2)) + rng.normal(size=(20, 2))[pair]
+    odd = np.zeros((20, 2)) + [0.0, 5.0]
+    rec = ErrorRecords(
+        n_kpm=np.full(n + 20, 300),
+        err_ego=np.vstack([err, odd + rng.normal(size=(20, 2)) * 0.2]),
+        db_traversal=np.concatenate([np.array([f"b{p % 4}" for p in pair]), np.full(20, "a")]),
+        query_traversal=np.concatenate([np.array([f"q{p}" for p in pair]), np.full(20, "odd")]),
+        db_condition=np.full(n + 20, "day"),
+        query_condition=np.full(n + 20, "day"),
+        status=np.full(n + 20, "ok"),
+    )
+    share, radius = {}, {}
+    for rho in (0.0, None):
+        cfg = replace(GAUSSIAN_ONLY, pair_correlation=rho)
+        model = fit_error_models(rec, cfg, traversals=["a"])["a"]
+        u = model.predict(300, 0.0, group=SAME_CONDITION, levels=[0.5])
+        share[rho], radius[rho] = u.provenance.shrinkage, float(u.bounds[0])
+    assert model.config.pair_correlation is not None and model.config.pair_correlation > 0.1
+    assert share[0.0] == pytest.approx(20 / 30)
+    assert 0.05 < share[None] < share[0.0] / 2
+    # the median bound follows the many pairs (~1.5 m), not the odd one (5 m)
+    assert radius[None] < 3.0 < radius[0.0]
 
 
 def test_fitting_a_traversal_without_fixes_fails_clearly(records: ErrorRecords) -> None:

@@ -93,6 +93,7 @@ def _newer_nested(d: dict[str, Any]) -> None:
         (lambda d: d.__setitem__("format", "something-else"), "not a credloc.error_model file"),
         (lambda d: d.__setitem__("kind", "gaussian_error_model"), "expected kind"),
         (lambda d: d["config"].__setitem__("fit_on", "sideways"), "fit_on must be one of"),
+        (lambda d: d["config"].__setitem__("pair_correlation", 1.5), "pair_correlation must be"),
         (
             lambda d: d["gaussian"]["binning"].__setitem__("lower_edges", [0, 5, 1]),
             "strictly increasing",
@@ -109,6 +110,7 @@ def _newer_nested(d: dict[str, Any]) -> None:
         "foreign-format",
         "wrong-kind",
         "bad-config",
+        "bad-rho",
         "bad-binning",
     ],  # fmt: skip
 )
@@ -119,6 +121,16 @@ def test_broken_or_newer_files_are_refused(
     edit(d)
     with pytest.raises(ErrorModelFormatError, match=message):
         TraversalErrorModel.from_dict(d)
+
+
+def test_the_fitted_pair_correlation_is_stored_and_old_files_read_as_independent(
+    model: TraversalErrorModel,
+) -> None:
+    d = copy.deepcopy(model.to_dict())
+    rho = d["config"]["pair_correlation"]
+    assert isinstance(rho, float) and 0.0 <= rho <= 1.0  # resolved at fit time, not None
+    del d["config"]["pair_correlation"]  # a file written before the option
+    assert TraversalErrorModel.from_dict(d).config.pair_correlation == 0.0
 
 
 def test_not_json_is_refused() -> None:
