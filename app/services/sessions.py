@@ -32,6 +32,7 @@ from app.domain.filters import (
     filter_state_to_dict,
 )
 from app.domain.filters.credibility import belief_position, credible_area
+from app.domain.filters.start import Anchor, motion_between, unknown_motion
 from app.domain.types import Measurement
 from app.storage.sessions import SessionRecord, SessionStore
 
@@ -141,15 +142,20 @@ class SessionService:
             flt = self._filter(config)
             if odometry is not None and belief is not None:
                 belief = flt.update_odometry(belief, odometry).posterior  # type: ignore[arg-type]
-            if belief is None or (gap is not None and gap > self.defaults.max_gap_s):
-                posterior = flt.initialize(measurement)
+            fresh = belief is None or (gap is not None and gap > self.defaults.max_gap_s)
+            pending = None if fresh or old.start_anchor is None else old.start_anchor
+            anchor = None if pending is None else Anchor.from_dict(pending)
+            if fresh or anchor is not None:  # a start, or one still waiting for a heading
+                posterior, anchor = _start(flt, config, measurement, anchor)
                 update = None
             else:
                 update = flt.update(belief, measurement)  # type: ignore[arg-type]
                 posterior = update.posterior
             restarted = update is None or update.restarted
             out.update(summarize(posterior, update, restarted=restarted, fix=fix))
-            return _advance(old, config, posterior, measurement.timestamp, out)
+            out["heading_known"] = anchor is None
+            new = _advance(old, config, posterior, measurement.timestamp, out)
+            return replace(new, start_anchor=None if anchor is None else anchor.to_dict())
 
         return self.store.update(session_id, mutate), out
 
@@ -174,6 +180,7 @@ class SessionService:
                         "update": None,
                         "fix": fix,
                         "restarted": False,
+                        "heading_known": False,
                     }
                 )
                 return replace(
@@ -183,6 +190,7 @@ class SessionService:
             update = flt.update_odometry(belief, odometry) if odometry is not None else None  # type: ignore[arg-type]
             posterior = flt.predict(update.posterior if update else belief, timestamp)  # type: ignore[arg-type]
             out.update(summarize(posterior, None, restarted=False, fix=fix))
+            out["heading_known"] = old.start_anchor is None
             return _advance(old, config, posterior, timestamp, out)
 
         return self.store.update(session_id, mutate), out
@@ -199,6 +207,31 @@ class SessionService:
             )
             return config, None
         return filter_state_from_dict(record.state)
+
+
+def _start(
+    flt: SigmaPointFilter | GaussianSumFilter,
+    config: SpfConfig | GsfConfig,
+    fix: Measurement,
+    anchor: Anchor | None,
+) -> tuple[SpfBelief | GsfBelief, Anchor | None]:
+    """A (re)start from ``fix``, and the anchor still waiting for a heading (None: known).
+
+    With a heading (the matched image's, or the client's) the filter starts from it.
+    Without one the first such fix becomes the anchor and the filter starts from each
+    fix with the heading unknown, until the displacement from the anchor is significant;
+    then it starts from the heading and speed of that displacement (``filters/start.py``).
+    """
+    spf = config if isinstance(config, SpfConfig) else config.spf
+    prior = spf.prior
+    if fix.heading is not None:
+        return flt.initialize(fix), None
+    if anchor is None:
+        return flt.initialize(fix, start=unknown_motion(prior)), Anchor.of(fix)
+    motion = motion_between(anchor, fix, prior.yaw_rate_std, spf.noise.accel_std)
+    if motion is None:
+        return flt.initialize(fix, start=unknown_motion(prior)), anchor
+    return flt.initialize(fix, start=motion), None
 
 
 def _check_order(record: SessionRecord, timestamp: float) -> None:

@@ -23,7 +23,7 @@ from typing import Any, Protocol
 
 from app.domain.errors import SessionConflict, UnknownSession
 
-SESSION_FORMAT_VERSION = 1
+SESSION_FORMAT_VERSION = 2  # 2: start_anchor (older replicas refuse, not crash)
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,6 +41,9 @@ class SessionRecord:
     n_frames: int = 0
     state: dict[str, Any] | None = None  # the filter's to_dict(); None before the first fix
     last: dict[str, Any] | None = None  # the last update's summary, for GET
+    # the first fix of a start without a heading, until the fixes have moved
+    # (``filters/start.py``); None when the heading is known
+    start_anchor: dict[str, Any] | None = None
     format_version: int = SESSION_FORMAT_VERSION
     stats: dict[str, Any] = field(default_factory=dict)
 

@@ -203,3 +203,58 @@ def test_a_frame_carries_the_persistent_share_of_the_model_its_filter_uses() -> 
     assert (
         frame_measurement(located, "spf", "gmm", 1.0).persistent_fraction == m.persistent_fraction
     )
+
+
+def _bare_fix(t: float, x: float, y: float) -> dict:
+    """A client fix without a heading."""
+    return {"timestamp": t, "position": {"x": x, "y": y}, "covariance": [[1.0, 0.0], [0.0, 1.0]]}
+
+
+def test_standing_still_without_a_heading_keeps_it_unknown(client: TestClient) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+    # within the fixes' noise: heading unknown, each fix is the answer, nothing drifts
+    for k, (x, y) in enumerate([(100.0, 50.0), (100.5, 49.6), (99.8, 50.3)]):
+        body = client.post(f"/v1/sessions/{sid}/fixes", json=_bare_fix(k * 1.0, x, y)).json()
+        assert body["heading_known"] is False and body["restarted"] is True
+        assert body["update"] is None
+        assert body["posterior"]["mean"]["x"] == pytest.approx(x)
+        assert body["posterior"]["mean"]["speed"] == 0.0
+        assert body["posterior"]["covariance"][2][2] == pytest.approx(np.pi**2)
+    assert client.get(f"/v1/sessions/{sid}").json()["last"]["heading_known"] is False
+
+
+@pytest.mark.parametrize("filter_kind", ["spf", "gsf"])
+def test_without_a_heading_the_session_starts_from_the_fixes_motion(
+    client: TestClient, filter_kind: str
+) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v", "filter": filter_kind}).json()["id"]
+    # driving north-west at 8 m/s; the car preset would have guessed east at 10 m/s
+    heading = 3 * np.pi / 4
+    step = 8.0 * np.array([np.cos(heading), np.sin(heading)])
+    for k in range(8):
+        x, y = np.array([100.0, 50.0]) + k * step
+        body = client.post(f"/v1/sessions/{sid}/fixes", json=_bare_fix(float(k), x, y)).json()
+        assert body["heading_known"] is (k > 0)
+        if k == 1:  # the start: the displacement's heading and speed
+            assert body["restarted"] is True and body["update"] is None
+            mean = body["posterior"]["mean"]
+            assert mean["heading"] == pytest.approx(heading, abs=0.2)
+            assert mean["speed"] == pytest.approx(8.0, rel=0.25)
+        elif k > 1:  # then the filter runs, and the fixes agree with its prediction
+            assert body["update"]["passed"] is True
+    mean = body["posterior"]["mean"]
+    assert mean["heading"] == pytest.approx(heading, abs=0.1)
+    # (the car preset's CTRV settles ~10 % fast on exact straight fixes at 1 Hz, with or
+    # without this start: its heading / yaw-rate spread shortens the predicted chord)
+    assert mean["speed"] == pytest.approx(8.0, rel=0.15)
+
+
+def test_a_fix_with_a_heading_ends_the_wait(client: TestClient) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+    body = client.post(f"/v1/sessions/{sid}/fixes", json=_bare_fix(0.0, 0.0, 0.0)).json()
+    assert body["heading_known"] is False
+    body = client.post(f"/v1/sessions/{sid}/fixes", json=_fix(1.0, 0.5, heading=2.0)).json()
+    assert body["heading_known"] is True and body["restarted"] is True
+    assert body["posterior"]["mean"]["heading"] == pytest.approx(2.0)
+    body = client.post(f"/v1/sessions/{sid}/fixes", json=_fix(2.0, 0.0)).json()
+    assert body["heading_known"] is True and body["update"] is not None

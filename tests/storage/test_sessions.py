@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import threading
 import time
 import uuid
@@ -157,3 +158,11 @@ def test_store_spec() -> None:
     assert isinstance(make_session_store("memory", 5), MemorySessionStore)
     with pytest.raises(ValueError, match="memory' or a redis"):
         make_session_store("postgres://x", 5)
+
+
+def test_record_from_before_the_start_anchor_loads_with_the_heading_known() -> None:
+    d = json.loads(_record().to_json())
+    del d["start_anchor"]
+    d["format_version"] = 1
+    back = SessionRecord.from_json(json.dumps(d))
+    assert back.start_anchor is None and back.format_version == 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Protocol, TypeVar
 
 from app.domain.filters.motion import Odometry
+from app.domain.filters.start import StartMotion
 from app.domain.filters.state import GsfBelief, SpfBelief, Update
 from app.domain.types import Measurement
 
@@ -14,9 +15,15 @@ B = TypeVar("B", SpfBelief, GsfBelief)
 class Filter(Protocol[B]):
     """Beliefs in, beliefs out: a filter object holds configuration, never session state."""
 
-    def initialize(self, measurement: Measurement, heading: float | None = None) -> B:
+    def initialize(
+        self,
+        measurement: Measurement,
+        heading: float | None = None,
+        start: StartMotion | None = None,
+    ) -> B:
         """Belief from the first fix and the heading of its matched map image
-        (``heading``, else ``measurement.heading``)."""
+        (``heading``, else ``measurement.heading``), or the heading and speed of
+        ``start`` (``filters/start.py``: from two fixes' displacement, or unknown)."""
         ...
 
     def predict(self, belief: B, timestamp: float) -> B:

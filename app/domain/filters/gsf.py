@@ -32,6 +32,7 @@ from app.domain.filters.spf import (
     start_heading,
     time_step,
 )
+from app.domain.filters.start import StartMotion
 from app.domain.filters.state import GsfBelief, Update
 from app.domain.types import FloatArray, GaussianMixture, Measurement
 
@@ -43,13 +44,20 @@ class GaussianSumFilter:
         self.config = config if config is not None else GsfConfig()
         self.spf = spf if spf is not None else SigmaPointFilter(self.config.spf)
 
-    def initialize(self, measurement: Measurement, heading: float | None = None) -> GsfBelief:
+    def initialize(
+        self,
+        measurement: Measurement,
+        heading: float | None = None,
+        start: StartMotion | None = None,
+    ) -> GsfBelief:
         """One mixand per error component (position z - mu_l, cov Sigma_l), then reduced;
-        heading as in ``SigmaPointFilter.initialize``."""
+        heading and ``start`` as in ``SigmaPointFilter.initialize``."""
         heading = start_heading(measurement, heading)
         mix = error_mixture_of(measurement.white())
         moments = [
-            self.spf.initial_moments(measurement.position - mix.means[i], mix.covs[i], heading)
+            self.spf.initial_moments(
+                measurement.position - mix.means[i], mix.covs[i], heading, start
+            )
             for i in range(mix.n_components)
         ]
         means = np.stack([x for x, _ in moments])

@@ -33,6 +33,7 @@ from app.domain.filters.motion import (
     state_mean,
     state_residual,
 )
+from app.domain.filters.start import StartMotion
 from app.domain.filters.state import OutOfOrderMeasurement, SpfBelief, Update
 from app.domain.types import FloatArray, Gaussian, Measurement, wrap_angle
 
@@ -167,13 +168,19 @@ class SigmaPointFilter:
 
     # ---- beliefs in, beliefs out -------------------------------------------------
 
-    def initialize(self, measurement: Measurement, heading: float | None = None) -> SpfBelief:
+    def initialize(
+        self,
+        measurement: Measurement,
+        heading: float | None = None,
+        start: StartMotion | None = None,
+    ) -> SpfBelief:
         """Belief from a first fix and the heading of its matched map image
-        (``heading``, else ``measurement.heading``, else 0)."""
+        (``heading``, else ``measurement.heading``, else 0) with the preset's spread and
+        speed prior, or the heading and speed of ``start`` (``filters/start.py``)."""
         heading = start_heading(measurement, heading)
         white = measurement.white()
         z = white.position - white.error.mean
-        x, P = self.initial_moments(z, white.error.cov, heading)
+        x, P = self.initial_moments(z, white.error.cov, heading, start)
         return SpfBelief(Gaussian(x, P), measurement.timestamp, measurement.persistent_cov())
 
     def predict(self, belief: SpfBelief, timestamp: float) -> SpfBelief:
@@ -242,17 +249,24 @@ class SigmaPointFilter:
     # ---- raw moments (shared with the Gaussian-sum filter) -----------------------
 
     def initial_moments(
-        self, position: FloatArray, position_cov: FloatArray, heading: float
+        self,
+        position: FloatArray,
+        position_cov: FloatArray,
+        heading: float,
+        start: StartMotion | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """Initial x (5,), P (5, 5) from a position (2,) with covariance (2, 2) and a heading."""
+        """Initial x (5,), P (5, 5) from a position (2,) with covariance (2, 2) and a
+        heading with the prior's spread and speed, or ``start``'s heading and speed."""
         prior = self.config.prior
+        if start is None:
+            start = StartMotion(heading, prior.heading_std, prior.speed_mean, prior.speed_std)
         x = np.array(
-            [position[0], position[1], wrap_angle(heading), prior.speed_mean, prior.yaw_rate_mean]
+            [position[0], position[1], wrap_angle(start.heading), start.speed, prior.yaw_rate_mean]
         )
         P = np.zeros((STATE_DIM, STATE_DIM))
         P[:2, :2] = position_cov
-        P[HEADING, HEADING] = prior.heading_std**2
-        P[SPEED, SPEED] = prior.speed_std**2
+        P[HEADING, HEADING] = start.heading_std**2
+        P[SPEED, SPEED] = start.speed_std**2
         P[YAW_RATE, YAW_RATE] = prior.yaw_rate_std**2
         return x, condition_covariance(P, self.config.min_eigenvalue)
 
