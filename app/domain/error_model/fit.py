@@ -34,9 +34,10 @@ records counts ``n_p / (1 + (n_p - 1) rho)`` (the survey-sampling design effect;
 most 1 / rho per pair). ``n_g`` stays a record count: the group cell already spans
 the pairs of every key, and what it is weighed against is the key's pooled bin, of
 other pair kinds; discounting it would move weight to that other kind (on the full
-preset it did: snow's Gaussian ECE 8.4 -> 11.7 %). Without it, 17 records of one cross-lane pair were
-69 % of a cell (full `paper` preset: sunny_2's top bin, where the held-out sunny
-queries land, took its 3.6 m lane offset from them); with it they are 25 %.
+preset it did: snow's Gaussian ECE 8.4 -> 11.7 %). Without the design effect, 17
+records of one cross-lane pair were 63 % of a cell (full `paper` preset: sunny_2's top
+bin, where the held-out sunny queries land, took its 3.6 m lane offset from them);
+with it they are 25 %.
 rho is estimated once per fit from the records (:func:`pair_correlation`) unless the
 config fixes it; 0 is the independent-records reading of files from before it.
 
