@@ -145,6 +145,22 @@ def test_cli_index_kinds_are_the_index_module_kinds() -> None:
         parser.parse_args(["build-map", "b", "--index-kind", "lsh"])
 
 
+@pytest.mark.parametrize("command", [["build-error-models", "b"],
+                                     ["evaluate", "calibration", "b", "--queries", "q"]])  # fmt: skip
+def test_cli_pair_correlation_is_auto_or_a_fraction(command: list[str]) -> None:
+    from app.cli import _error_model_config, build_parser
+
+    parser = build_parser()
+    assert _error_model_config(parser.parse_args(command)).pair_correlation is None  # estimated
+    auto = parser.parse_args([*command, "--pair-correlation", "auto"])
+    assert _error_model_config(auto).pair_correlation is None
+    fixed = parser.parse_args([*command, "--pair-correlation", "0.3"])
+    assert _error_model_config(fixed).pair_correlation == 0.3
+    for bad in ("1.5", "-0.1", "x"):
+        with pytest.raises(SystemExit):
+            parser.parse_args([*command, "--pair-correlation", bad])
+
+
 def test_re_roling_a_traversal_relearns_the_vocabulary_only(tmp_path: Path, xfeat) -> None:  # type: ignore[no-untyped-def]
     from dataclasses import replace
 
