@@ -13,14 +13,14 @@ from app.services.sessions import SessionService
 
 
 def get_app_settings(request: Request) -> Settings:
-    return request.app.state.settings  # type: ignore[no-any-return]
+    return request.app.state.settings
 
 
 def get_runtime(request: Request) -> MapRuntime:
     runtime = getattr(request.app.state, "runtime", None)
     if runtime is None:
         raise ModelNotReady("the map is not loaded yet")
-    return runtime  # type: ignore[no-any-return]
+    return runtime
 
 
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
@@ -28,7 +28,7 @@ RuntimeDep = Annotated[MapRuntime, Depends(get_runtime)]
 
 
 def get_sessions(request: Request) -> SessionService:
-    return request.app.state.sessions  # type: ignore[no-any-return]
+    return request.app.state.sessions
 
 
 SessionsDep = Annotated[SessionService, Depends(get_sessions)]

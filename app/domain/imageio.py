@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import warnings
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -148,7 +149,7 @@ def decode_image(
         flags = _REDUCED_GREY[factor]
     buf = np.frombuffer(data, dtype=np.uint8)
     try:
-        img = cv2.imdecode(buf, flags)
+        img: npt.NDArray[np.generic] | None = cv2.imdecode(buf, flags)
     except cv2.error as exc:
         raise ImageDecodeError(f"{header.format} image could not be decoded ({exc})") from exc
     if img is None:
@@ -228,7 +229,8 @@ def normalize_image(
         return np.ascontiguousarray(grey)
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
     interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
-    return cv2.resize(grey, size, interpolation=interp)
+    resized = cv2.resize(grey, size, interpolation=interp)
+    return cast(npt.NDArray[np.float32], resized)  # resize keeps grey's float32
 
 
 def load_image(

@@ -26,7 +26,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -322,7 +322,10 @@ def query_run(
         if not bad[i]:
             return localizer.localize_stored(query, ids[i], list(database))
         assert corrupt is not None
-        img = cv2.imread(str(localizer.bundle.image_path(query, i)), cv2.IMREAD_COLOR)
+        img = cast(
+            npt.NDArray[np.uint8],  # IMREAD_COLOR decodes to 8-bit BGR
+            cv2.imread(str(localizer.bundle.image_path(query, i)), cv2.IMREAD_COLOR),
+        )
         return localizer.localize_image(corrupt[2](img, i), list(database))
 
     rows = np.arange(0, n, stride)

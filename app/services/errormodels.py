@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -122,7 +122,12 @@ def condition_statistics(
         return np.load(path)
     stats = np.array(
         [
-            image_statistics(cv2.imread(str(bundle.image_path(traversal, i)), cv2.IMREAD_COLOR))
+            image_statistics(
+                cast(
+                    npt.NDArray[np.uint8],  # IMREAD_COLOR decodes to 8-bit BGR
+                    cv2.imread(str(bundle.image_path(traversal, i)), cv2.IMREAD_COLOR),
+                )
+            )
             for i in range(len(bundle.table(traversal)))
         ]
     )

@@ -18,7 +18,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -227,7 +227,8 @@ class Localizer:
         k = max_keypoints or self.query_keypoints
         if global_descriptor is None and self.dense:
             raise ValueError("this map retrieves with dense VLAD: pass global_descriptor")
-        feats = LocalFeatureSet(keypoints[:k], descriptors[:k], np.zeros(min(k, len(keypoints))),
+        feats = LocalFeatureSet(keypoints[:k], descriptors[:k],
+                                np.zeros(min(k, len(keypoints)), np.float32),
                                 np.asarray(image_size))  # fmt: skip
         g = self.vocabulary.encode(descriptors) if global_descriptor is None else global_descriptor
         return self._localize(feats, g, traversals, {"decode": 0.0, "extract": 0.0}, t0)
@@ -275,7 +276,9 @@ class Localizer:
         feats = self.extractor.extract(image, self.query_keypoints, dense=self.dense)
         timings["extract"] = _ms(t)
         t = time.perf_counter()
-        g = self.vocabulary.encode(feats.dense if self.dense else feats.descriptors)
+        g = self.vocabulary.encode(
+            cast(npt.NDArray[np.floating], feats.dense) if self.dense else feats.descriptors
+        )
         timings["global"] = _ms(t)
         return self._localize(feats, g, traversals, timings, t0)
 

@@ -314,7 +314,7 @@ def keypoint_centroids(run: _Build) -> np.ndarray:
 
 
 def _raw_vlads(
-    run: _Build, traversal: str, centroids: np.ndarray, rows: Sequence[int]
+    run: _Build, traversal: str, centroids: np.ndarray, rows: Sequence[int] | np.ndarray
 ) -> np.ndarray:
     """Un-projected VLADs (len(rows), k*D) of one traversal, from the cache or features.h5."""
     if run.dense:

@@ -88,12 +88,12 @@ class ErrorModelStore:
         return p
 
     def meta(self, version: str) -> dict[str, Any]:
-        return json.loads((self.path(version) / "meta.json").read_text(encoding="utf-8"))  # type: ignore[no-any-return]
+        return json.loads((self.path(version) / "meta.json").read_text(encoding="utf-8"))
 
     def read_json(self, version: str, name: str) -> dict[str, Any]:
         p = self.path(version) / name
         try:
-            return json.loads(p.read_text(encoding="utf-8"))  # type: ignore[no-any-return]
+            return json.loads(p.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
             raise ErrorModelStoreError(f"{p}: unreadable ({exc})") from exc
 

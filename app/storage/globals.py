@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -58,7 +59,8 @@ def save_vocabulary(directory: str | Path, vocab: VladVocabulary) -> Path:
     directory = Path(directory)
     meta, arrays = vocab.to_dict()
     npz = directory / VOCABULARY_NPZ
-    atomic_write(npz, lambda fh: np.savez(fh, **arrays))
+    # as dict[str, Any]: mypy otherwise matches **arrays against savez's `allow_pickle: bool`
+    atomic_write(npz, lambda fh: np.savez(fh, **cast(dict[str, Any], arrays)))
     meta = {**meta, "arrays": VOCABULARY_NPZ, "sha256": _sha256(npz)}
     atomic_write_json(directory / VOCABULARY_JSON, meta)
     return directory / VOCABULARY_JSON

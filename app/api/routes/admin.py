@@ -44,7 +44,7 @@ async def get_job(job_id: str, request: Request, _: AdminDep) -> dict[str, Any]:
     job = request.app.state.rebuilds.get(job_id)
     if job is None:
         raise ApiError(404, "unknown_job", f"no job {job_id!r} on this replica")
-    return job.to_dict()  # type: ignore[no-any-return]
+    return job.to_dict()
 
 
 @router.get("/error-models")

@@ -49,4 +49,4 @@ async def metrics(request: Request) -> Response:
     """Prometheus metrics."""
     sessions = getattr(request.app.state, "sessions", None)
     live = await run_in_threadpool(sessions.count) if sessions is not None else None
-    return request.app.state.metrics.render(live)  # type: ignore[no-any-return]
+    return request.app.state.metrics.render(live)

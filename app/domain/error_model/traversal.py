@@ -48,7 +48,7 @@ class TraversalErrorModel:
     gaussian: GaussianErrorModel
     gmm: GmmErrorModel | None
     config: ErrorModelConfig
-    data: Mapping[str, Any]
+    data: dict[str, Any]
     fitted_at: str | None = None
 
     def __post_init__(self) -> None:

@@ -106,7 +106,8 @@ def sort_by_score(
 ) -> LocalFeatureSet:
     """Build a :class:`LocalFeatureSet` with rows ordered best score first."""
     order = np.argsort(-np.asarray(scores), kind="stable")
-    return LocalFeatureSet(keypoints[order], descriptors[order], scores[order], image_size, dense)
+    size = np.asarray(image_size, np.int64)  # what __post_init__ converts it to anyway
+    return LocalFeatureSet(keypoints[order], descriptors[order], scores[order], size, dense)
 
 
 @runtime_checkable

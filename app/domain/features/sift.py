@@ -50,7 +50,9 @@ class SiftLocalFeatures:
     def _sift(self, k: int) -> cv2.SIFT:
         cache = self._local.__dict__.setdefault("sift", {})
         if k not in cache:
-            cache[k] = cv2.SIFT_create(nfeatures=k, contrastThreshold=self._contrast_threshold)
+            cache[k] = cv2.SIFT_create(  # type: ignore[attr-defined]  # exists at runtime, missing from cv2 stubs
+                nfeatures=k, contrastThreshold=self._contrast_threshold
+            )
         return cache[k]
 
     def extract(

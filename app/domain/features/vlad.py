@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import faiss
 import numpy as np
@@ -181,7 +181,9 @@ class VladVocabulary:
         """PCA-project and L2-normalise raw VLADs (..., k*D) -> (..., dim)."""
         if self.pca_proj is None or self.pca_mean is None:
             return l2_normalize(np.asarray(raw, np.float32))
-        return l2_normalize((np.asarray(raw, np.float32) - self.pca_mean) @ self.pca_proj.T)
+        # float32 @ float32 is float32 at runtime; numpy's matmul stub says float64
+        projected = cast(F32, (np.asarray(raw, np.float32) - self.pca_mean) @ self.pca_proj.T)
+        return l2_normalize(projected)
 
     def encode(self, descriptors: npt.NDArray[np.floating]) -> F32:
         """Global descriptor (dim,) float32, unit L2 (zero for an image without keypoints)."""

@@ -66,7 +66,7 @@ class FaissTraversalIndex:
         if ivf is not None and nprobe is not None:
             ivf.nprobe = int(min(nprobe, ivf.nlist))
         if self.kind == "hnsw" and ef_search is not None:
-            faiss.downcast_index(self.index).hnsw.efSearch = int(ef_search)
+            faiss.downcast_index(self.index).hnsw.efSearch = int(ef_search)  # type: ignore[attr-defined]  # IndexHNSW* has .hnsw; stubs say Index
 
     def save(self, path: str | Path) -> None:
         """Write atomically (temporary file + rename)."""
