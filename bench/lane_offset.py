@@ -1,11 +1,11 @@
-"""How well ground-plane parallax measures the lateral offset between a query and a map image.
+"""How well the matches measure the lateral offset between a query and a map image.
 
     .venv/bin/python bench/lane_offset.py BUNDLE --pairs q_sunny:sunny_2,q_sunny:sunny_3 [--frames 150]
 
 For evenly spaced frames of each query traversal, the map image of the other
 traversal nearest by position is matched (mutual NN + MAGSAC++, as the service does),
-and ``app.domain.matching.parallax.ground_lateral_offset`` estimates the query's
-lateral offset from the inliers below the horizon. It is compared with the offset of
+and ``app.domain.matching.parallax.relative_offset`` estimates the query camera's
+offset from the inliers (essential matrix, scale from the points below the horizon). It is compared with the offset of
 the two images' stored positions in the map image's frame (left positive). The stored
 positions include each traversal's map misalignment, which no image shows, so the two
 differ by it; a lane apart they differ by metres. Prints one row per pair.
@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.domain.matching.mutual_nn import match_pair  # noqa: E402
-from app.domain.matching.parallax import GroundCamera, ground_lateral_offset  # noqa: E402
+from app.domain.matching.parallax import GroundCamera, relative_offset  # noqa: E402
 from app.domain.matching.verify import MagsacVerifier  # noqa: E402
 from app.storage.bundle import MapBundle, open_bundle  # noqa: E402
 from app.storage.features import read_features  # noqa: E402
@@ -45,7 +45,7 @@ def measure(bundle: MapBundle, query: str, db: str, frames: int, cam: GroundCame
         v = verifier.verify(pq, pmap)
         if v.n_inliers < MIN_INLIERS:
             continue
-        off = ground_lateral_offset(pq[v.inlier_mask], pmap[v.inlier_mask], cam)
+        off = relative_offset(pq[v.inlier_mask], pmap[v.inlier_mask], cam)
         if off is None:
             continue
         h = mt.heading[j]
@@ -53,7 +53,7 @@ def measure(bundle: MapBundle, query: str, db: str, frames: int, cam: GroundCame
         est.append(off.lateral)
         table.append(float(d @ np.array([-np.sin(h), np.cos(h)])))
         inliers.append(v.n_inliers)
-        ground.append(off.n_points)
+        ground.append(off.n_ground)
     e, t = np.asarray(est), np.asarray(table)
     return {
         "n": len(e),

@@ -1,46 +1,42 @@
-"""Metric lateral offset between two views of a road from ground-plane parallax.
+"""Metric offset between a query camera and a matched map camera, from the matches.
 
-The error of a fix is mostly the offset between the query camera and the matched map
-camera (another lane, a few metres to the side), and the error models can only treat
-it as noise. With a level pinhole camera at a known height ``h`` above a flat ground,
-the verified matches on the ground say how far to the side the query was. For a
-ground point at depth Z in the map camera (image row ``y_m = cy + f h / Z``), a query
-camera offset by ``t`` to the left and ``l`` forward and turned by a small yaw
-``delta`` sees it shifted horizontally by
+A fix's error is mostly the offset between the query camera and the map camera whose
+position it reports (another lane, a few metres to the side), and the error models can
+only treat it as noise. The verified matches know more: the essential matrix of the
+two views (calibrated, level pinhole cameras) gives their rotation and the direction of
+the baseline, and the points below the horizon, if most lie on the road at the known
+camera height ``h`` below the map camera, fix its length. Triangulated with a unit
+baseline, those points sit at a median height ``y_u`` below the camera; the baseline
+is then ``h / y_u`` metres.
 
-    x_q - x_m ~ f delta (1 + (x_m - cx)^2 / f^2) + t (y_m - cy) / h
-                + l (x_m - cx)(y_m - cy) / (f h)
+Returns the query camera's centre in the map camera's frame: ``lateral`` to the left,
+``forward`` along its axis (metres), and the yaw between them. The map image's stored
+position also carries that traversal's map misalignment, which no image shows.
 
-(first order in delta, t / Z and l / Z, plus the t l / Z^2 term, whose coefficient is
-one more unknown, so the fit stays linear; image x to the right). On exact projections
-the lateral offset comes back within 0.05 m with a forward offset of 0.5 m and a yaw
-of 0.08 rad (tests); the forward one absorbs the yaw-lateral interaction. So a linear fit of the
-horizontal disparity of the inliers below the horizon on ``(y_m - cy) / h`` gives the
-lateral offset ``t`` in metres, whatever the yaw. Points below the horizon that are
-not on the ground (a wall's foot, a car) break the model: the fit is robust (Huber
-IRLS) and reports its residual scale.
-
-Not used on the query path yet: ``bench/lane_offset.py`` measures it against the
-traversals' positions (docs/error_models.md). It needs the bundle's camera
-(simulated maps have it; imported real traversals without intrinsics do not).
+Not on the query path yet: ``bench/lane_offset.py`` measures it against stored
+positions (docs/error_models.md). It needs the bundle's camera (simulated maps have
+it; imported real traversals without intrinsics do not).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["GroundCamera", "LateralOffset", "ground_lateral_offset"]
+__all__ = ["GroundCamera", "RelativeOffset", "relative_offset"]
 
-MIN_GROUND_POINTS = 10
-HORIZON_MARGIN_PX = 15.0  # rows this far below the principal point count as ground
+MIN_POINTS = 8
+MIN_GROUND_POINTS = 5
+HORIZON_MARGIN_PX = 15.0  # rows this far below the principal point may be road
+MIN_PARALLAX_PX = 1.0  # 90 % of a rotation-only fit within this: no baseline
 
 
 @dataclass(frozen=True, slots=True)
 class GroundCamera:
-    """What the fit needs of a level pinhole camera: focal length, principal point, height."""
+    """A level pinhole camera: focal length, principal point, height above the ground."""
 
     f: float
     cx: float
@@ -55,64 +51,82 @@ class GroundCamera:
         return cls(float(camera["fx"]), float(camera["cx"]), float(camera["cy"]),
                    float(camera["height_m"]))  # fmt: skip
 
+    @property
+    def K(self) -> npt.NDArray[np.float64]:
+        return np.array([[self.f, 0.0, self.cx], [0.0, self.f, self.cy], [0.0, 0.0, 1.0]])
+
 
 @dataclass(frozen=True, slots=True)
-class LateralOffset:
-    """Query camera minus map camera, metres to the map camera's left (``lateral``) and
-    forward (``forward``, from the same fit, less reliable), the yaw difference (rad),
-    the fit's residual scale (px) and the number of ground points used."""
+class RelativeOffset:
+    """Query camera centre in the map camera's frame: metres to its left (``lateral``)
+    and ahead (``forward``); ``yaw`` (rad, left positive) of the query relative to the
+    map camera; ``n_ground`` points fixed the scale (0: no parallax, offset ~0)."""
 
     lateral: float
     forward: float
     yaw: float
-    residual_px: float
-    n_points: int
+    n_ground: int
 
 
-def ground_lateral_offset(
+def relative_offset(
     query_pts: npt.ArrayLike,
     map_pts: npt.ArrayLike,
     camera: GroundCamera,
-    min_points: int = MIN_GROUND_POINTS,
-    margin_px: float = HORIZON_MARGIN_PX,
-) -> LateralOffset | None:
-    """The offset from verified correspondences (M, 2) <-> (M, 2), or None with fewer
-    than ``min_points`` of them below the horizon."""
+    min_ground: int = MIN_GROUND_POINTS,
+) -> RelativeOffset | None:
+    """The offset from verified correspondences (M, 2) <-> (M, 2) in pixels, or None
+    when the essential matrix or the scale cannot be had (too few points, too few of
+    them below the horizon in front of both cameras)."""
     q = np.asarray(query_pts, dtype=np.float64).reshape(-1, 2)
     m = np.asarray(map_pts, dtype=np.float64).reshape(-1, 2)
     if q.shape != m.shape:
         raise ValueError(f"point sets differ in shape: {q.shape} vs {m.shape}")
-    below = m[:, 1] > camera.cy + margin_px
-    if int(below.sum()) < min_points:
+    if len(q) < MIN_POINTS:
         return None
-    q, m = q[below], m[below]
-    dx = q[:, 0] - m[:, 0]
-    row = (m[:, 1] - camera.cy) / camera.height_m
-    cross = (m[:, 0] - camera.cx) * (m[:, 1] - camera.cy) / (camera.f * camera.height_m)
-    yaw_col = 1.0 + ((m[:, 0] - camera.cx) / camera.f) ** 2
-    # second order, t l / Z^2: the lateral shift grows as the query is nearer
-    near = (m[:, 1] - camera.cy) ** 2 / (camera.f * camera.height_m**2)
-    A = np.stack([yaw_col, row, cross, near], axis=1)
-    coef, scale = _huber_fit(A, dx)
-    return LateralOffset(
-        lateral=float(coef[1]),
-        forward=float(coef[2]),
-        yaw=float(np.arctan(coef[0] / camera.f)),
-        residual_px=scale,
-        n_points=len(dx),
-    )
+    K = camera.K
+    try:
+        rotation_only = _rotation_only(q, m, K)
+        if rotation_only is not None:  # no baseline to measure: the cameras coincide
+            return RelativeOffset(0.0, 0.0, _yaw(rotation_only), 0)
+        E, mask = cv2.findEssentialMat(m, q, K, cv2.RANSAC, 0.999, 1.0)
+        if E is None or E.shape != (3, 3):
+            return None
+        _, R_cv, t, pose_mask = cv2.recoverPose(E, m, q, K, mask=mask)
+    except cv2.error:
+        return None
+    R = np.asarray(R_cv, dtype=np.float64)
+    yaw = _yaw(R)
+    good = pose_mask.reshape(-1) > 0
+    P_map = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P_query = K @ np.hstack([R, t])
+    X = cv2.triangulatePoints(P_map, P_query, m[good].T, q[good].T)
+    X = (X[:3] / X[3]).T  # unit baseline, map camera frame (x right, y down, z ahead)
+    ground = (m[good][:, 1] > camera.cy + HORIZON_MARGIN_PX) & (X[:, 2] > 0) & (X[:, 1] > 0)
+    if int(ground.sum()) < min_ground:
+        return None
+    scale = camera.height_m / float(np.median(X[ground, 1]))
+    centre = (-R.T @ t).reshape(3) * scale
+    return RelativeOffset(float(-centre[0]), float(centre[2]), yaw, int(ground.sum()))
 
 
-def _huber_fit(
-    A: npt.NDArray[np.float64], b: npt.NDArray[np.float64], iters: int = 20
-) -> tuple[npt.NDArray[np.float64], float]:
-    """Least squares with Huber weights (k = 1.5 robust sigmas), scale by the MAD."""
-    w: npt.NDArray[np.float64] = np.ones(len(b))
-    coef: npt.NDArray[np.float64] = np.zeros(A.shape[1])
-    scale = 0.0
-    for _ in range(iters):
-        coef = np.asarray(np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0], np.float64)
-        r = b - A @ coef
-        scale = float(1.4826 * np.median(np.abs(r))) + 1e-9
-        w = np.sqrt(np.minimum(1.0, 1.5 * scale / np.maximum(np.abs(r), 1e-12)))
-    return coef, scale
+def _yaw(R: npt.NDArray[np.float64]) -> float:
+    """Yaw (left positive) of the query camera for x_query = R x_map (+ t)."""
+    return float(np.arctan2(-R[2, 0], R[0, 0]))
+
+
+def _rotation_only(
+    q: npt.NDArray[np.float64], m: npt.NDArray[np.float64], K: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64] | None:
+    """The rotation R when a pure rotation (the infinite homography K R K^-1) explains
+    90 % of the matches to within MIN_PARALLAX_PX, else None (the near points, on the
+    road, are the ones a baseline moves: a median would miss them)."""
+    H, _ = cv2.findHomography(m, q, cv2.RANSAC, 1.0)
+    if H is None:
+        return None
+    h = H @ np.hstack([m, np.ones((len(m), 1))]).T
+    if float(np.quantile(np.linalg.norm(q - (h[:2] / h[2]).T, axis=1), 0.9)) >= MIN_PARALLAX_PX:
+        return None
+    M = np.linalg.inv(K) @ H @ K
+    u, _, vt = np.linalg.svd(M)  # nearest rotation
+    R = u @ vt
+    return R if np.linalg.det(R) > 0 else None
