@@ -21,9 +21,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.domain.features.presets import DEFAULT_PRESET, get_preset  # noqa: E402
 from app.domain.matching.mutual_nn import match_pair  # noqa: E402
 from app.domain.matching.parallax import GroundCamera, relative_offset  # noqa: E402
 from app.domain.matching.verify import MagsacVerifier  # noqa: E402
+from app.services.localization import LocalizerConfig  # noqa: E402
 from app.storage.bundle import MapBundle, open_bundle  # noqa: E402
 from app.storage.features import read_features  # noqa: E402
 
@@ -32,13 +34,16 @@ MIN_INLIERS = 24  # the localizer's no-fix floor
 
 def measure(bundle: MapBundle, query: str, db: str, frames: int, cam: GroundCamera) -> dict:
     qt, mt = bundle.table(query), bundle.table(db)
-    verifier = MagsacVerifier()
+    # the localizer's matcher threshold (the bundle's feature preset) and verifier settings
+    threshold = get_preset(bundle.manifest.feature_preset or DEFAULT_PRESET).match_threshold
+    cfg = LocalizerConfig()
+    verifier = MagsacVerifier(cfg.ransac_threshold_px, cfg.ransac_confidence, cfg.ransac_max_iters)
     est, table, inliers, ground = [], [], [], []
     for i in np.linspace(0, len(qt.x) - 1, frames).astype(int):
         j = int(np.argmin((mt.x - qt.x[i]) ** 2 + (mt.y - qt.y[i]) ** 2))
         fq = read_features(bundle.features_path(query), str(qt.image_id[i]))
         fm = read_features(bundle.features_path(db), str(mt.image_id[j]))
-        pm = match_pair(fq.descriptors, fm.descriptors)
+        pm = match_pair(fq.descriptors, fm.descriptors, threshold)
         if len(pm.query_idx) < 8:
             continue
         pq, pmap = fq.keypoints[pm.query_idx], fm.keypoints[pm.map_idx]

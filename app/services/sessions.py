@@ -140,15 +140,15 @@ class SessionService:
             config, belief = self._load(old)
             gap = None if belief is None else measurement.timestamp - belief.timestamp
             flt = self._filter(config)
-            if odometry is not None and belief is not None:
-                belief = flt.update_odometry(belief, odometry).posterior  # type: ignore[arg-type]
             fresh = belief is None or (gap is not None and gap > self.defaults.max_gap_s)
-            pending = None if fresh or old.start_anchor is None else old.start_anchor
-            anchor = None if pending is None else Anchor.from_dict(pending)
+            stored = None if fresh else old.start_anchor  # a fresh start drops the anchor
+            anchor = None if stored is None else Anchor.from_dict(stored)
             if fresh or anchor is not None:  # a start, or one still waiting for a heading
                 posterior, anchor = _start(flt, config, measurement, anchor)
                 update = None
-            else:
+            else:  # a (re)start discards the belief, so odometry is fused only here
+                if odometry is not None:
+                    belief = flt.update_odometry(belief, odometry).posterior  # type: ignore[arg-type]
                 update = flt.update(belief, measurement)  # type: ignore[arg-type]
                 posterior = update.posterior
             restarted = update is None or update.restarted
