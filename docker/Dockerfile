@@ -16,6 +16,8 @@ RUN pip install --no-deps . && useradd --create-home --uid 10001 credloc
 USER credloc
 
 EXPOSE 8000
-HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
-    CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
+# healthy = ready to serve: map and error models loaded and the session store answering
+# (/readyz, 503 otherwise); /healthz only says the process is up
+HEALTHCHECK --interval=15s --timeout=3s --start-period=120s --retries=3 \
+    CMD curl -fsS http://127.0.0.1:8000/readyz || exit 1
 CMD ["credloc", "serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -27,7 +27,12 @@ def test_dockerfile_is_well_formed() -> None:
     assert all(op in known for op, _ in ins), [op for op, _ in ins if op not in known]
     ops = dict(ins)
     assert ops["USER"] not in ("root", "0"), "the service must not run as root"
-    assert "/healthz" in ops["HEALTHCHECK"]
+    # healthy means ready to serve (map, models, session store), not just alive
+    probe = re.search(r"http://127\.0\.0\.1:8000(/\S*)", ops["HEALTHCHECK"])
+    assert probe is not None and probe.group(1) == "/readyz"
+    from app.api.routes.health import router
+
+    assert "/readyz" in {getattr(r, "path", None) for r in router.routes}
     assert '"serve"' in ops["CMD"]
 
 
