@@ -130,6 +130,29 @@ def _error_model_config(args: argparse.Namespace) -> Any:
     )  # fmt: skip
 
 
+def _report_build(result: dict[str, Any], progress_json: bool) -> None:
+    """The build's summary line (stdout) and its self-check warnings (stderr), or one
+    JSON ``done`` event carrying both."""
+    warnings = (result.get("calibration") or {}).get("warnings", [])
+    if progress_json:
+        print(json.dumps({"event": "done", "version": result["version"], "warnings": warnings}),
+              flush=True)  # fmt: skip
+    else:
+        print(f"error models {result['version']}: {len(result['traversals'])} traversals, "
+              f"{result['n_fixed_records']} fixes of {result['n_records']} records, "
+              f"{result['build_seconds']} s")  # fmt: skip
+        if warnings:
+            print(f"self-check: {len(warnings)} coverage warning(s) (the version is committed; "
+                  "see docs/error_models.md):", file=sys.stderr)  # fmt: skip
+            folds: dict[tuple[str, str], list[str]] = {}
+            for w in warnings:  # one line per fold and model
+                folds.setdefault((w["traversal"], w["model"]), []).append(
+                    f"{w['verdict']} at {w['level']:g} ({w['observed']:.3f} inside)"
+                )
+            for (t, kind), parts in folds.items():
+                print(f"  {t} held out ({kind}): {', '.join(parts)}", file=sys.stderr)
+
+
 def cmd_build_error_models(args: argparse.Namespace) -> int:
     from app.services.errormodels import build_error_models
 
@@ -140,12 +163,7 @@ def cmd_build_error_models(args: argparse.Namespace) -> int:
         self_check=not args.no_self_check,
         pair_stride=args.pair_stride,
     )
-    if args.progress_json:
-        print(json.dumps({"event": "done", "version": result["version"]}), flush=True)
-    else:
-        print(f"error models {result['version']}: {len(result['traversals'])} traversals, "
-              f"{result['n_fixed_records']} fixes of {result['n_records']} records, "
-              f"{result['build_seconds']} s")  # fmt: skip
+    _report_build(result, args.progress_json)
     return 0
 
 

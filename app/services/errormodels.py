@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.domain.calibration.metrics import calibration_report
+from app.domain.calibration.metrics import calibration_report, coverage_warnings
 from app.domain.calibration.plots import ece_table_markdown, reliability_diagram
 from app.domain.condition import ConditionClassifier, image_statistics
 from app.domain.error_model.base import Uncertainty
@@ -477,9 +477,37 @@ def _meta(
         # the fitted one (config's None = estimated from the records)
         "pair_correlation": next(iter(models.values())).config.pair_correlation,
         "build_seconds": round(seconds, 1),
-        "calibration": {"method": "leave one database traversal out", "per_traversal": summary},
+        "calibration": {
+            "method": "leave one database traversal out",
+            "per_traversal": summary,
+            "warnings": self_check_warnings(summary),
+        },
         "reliability_png": "reliability.png" if check else None,
     }
+
+
+def self_check_warnings(per_traversal: dict[str, Any]) -> list[dict[str, Any]]:
+    """The self-check folds whose coverage left its band (``coverage_warnings``).
+
+    An overconfident fold means fixes like that traversal's get regions too small; on
+    the maps measured here the cause was a pair kind the rest of the map does not hold
+    (no other traversal of its lane and condition; docs/error_models.md, "Nine folds
+    instead of three"). A map that adds such a traversal removes it."""
+    out = []
+    for t, fold in per_traversal.items():
+        for kind in KINDS:
+            if kind not in fold:
+                continue
+            for w in coverage_warnings(fold[kind]["coverage"]):
+                lo, hi = w.band
+                out.append({
+                    "traversal": t, "condition": fold["condition"], "model": kind, **w.to_dict(),
+                    "message": (
+                        f"{t} held out ({kind}): {w.verdict} at {w.level:g}, {w.observed:.3f} "
+                        f"of its fixes inside the {w.level:g} region (band {lo:g}-{hi:g})"
+                    ),
+                })  # fmt: skip
+    return out
 
 
 def _now() -> str:

@@ -96,6 +96,17 @@ def test_rebuild_swaps_models_while_serving(client: TestClient, map_copy: Path) 
     assert [v["version"] for v in after["versions"]][:2] == [new, old]
     listed = after["versions"][0]
     assert listed["calibration"]["per_traversal"]["day_left"]["gaussian"]["ece"] >= 0
+    # a warning for exactly the folds and levels whose coverage left its band
+    judged = {(w["traversal"], w["model"], w["level"]) for w in listed["calibration"]["warnings"]}
+    bands = {0.68: (0.58, 0.78), 0.95: (0.90, 0.99)}
+    expected = {
+        (t, kind, level)
+        for t, fold in listed["calibration"]["per_traversal"].items()
+        for kind in ("gaussian", "gmm")
+        for level, (lo, hi) in bands.items()
+        if kind in fold and not lo <= fold[kind]["coverage"][str(level)] <= hi
+    }
+    assert judged == expected
     png = client.get(listed["reliability_diagram"], headers=AUTH)
     assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
     r = client.post("/v1/localize", files={"image": ("q.jpg", img, "image/jpeg")})

@@ -16,7 +16,12 @@ import numpy as np
 import pytest
 
 from app.services.crossval import QueryRun, pair_run, winner_run
-from app.services.errormodels import Workspace, build_error_models, load_current
+from app.services.errormodels import (
+    Workspace,
+    build_error_models,
+    load_current,
+    self_check_warnings,
+)
 from app.storage.bundle import open_bundle
 
 pytestmark = pytest.mark.slow
@@ -189,3 +194,44 @@ def test_evaluate_filters_with_corrupted_frames(tiny: Path, kind: str) -> None:
             assert m["d_err_m"] >= 0.0
     with pytest.raises(ValueError, match="unknown corruption"):
         evaluate_filters(tiny, [query], corrupt="fog")
+
+
+def test_self_check_warnings_name_the_fold_model_and_side() -> None:
+    folds = {
+        "night_2": {"condition": "night", "n": 1801,
+                    "gaussian": {"coverage": {"0.68": 0.05, "0.95": 0.91, "0.997": 0.99}},
+                    "gmm": {"coverage": {"0.68": 0.0, "0.95": 0.84, "0.997": 0.98}}},
+        "snow_2": {"condition": "snow", "n": 1771,
+                   "gaussian": {"coverage": {"0.68": 0.73, "0.95": 0.99, "0.997": 1.0}}},
+    }  # fmt: skip
+    warnings = self_check_warnings(folds)
+    got = [(w["traversal"], w["model"], w["level"], w["verdict"]) for w in warnings]
+    assert got == [
+        ("night_2", "gaussian", 0.68, "overconfident"),
+        ("night_2", "gmm", 0.68, "overconfident"),
+        ("night_2", "gmm", 0.95, "overconfident"),
+    ]
+    assert warnings[2]["message"].startswith("night_2 held out (gmm): overconfident at 0.95, 0.840")
+    assert all(w["condition"] == "night" for w in warnings)
+
+
+def test_the_build_command_prints_its_self_check_warnings(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from app.cli import _report_build
+
+    folds = {"night_2": {"condition": "night", "n": 9,
+                         "gaussian": {"coverage": {"0.68": 0.05, "0.95": 0.95}}}}  # fmt: skip
+    result = {"version": "v1", "traversals": ["a", "b", "c"], "n_fixed_records": 9,
+              "n_records": 10, "build_seconds": 1.0,
+              "calibration": {"warnings": self_check_warnings(folds)}}  # fmt: skip
+    _report_build(result, progress_json=False)
+    out, err = capsys.readouterr()
+    assert out.startswith("error models v1: 3 traversals")
+    assert "1 coverage warning" in err
+    assert "night_2 held out (gaussian): overconfident at 0.68 (0.050 inside)" in err
+    _report_build(result, progress_json=True)
+    done = json.loads(capsys.readouterr().out)
+    assert done["event"] == "done" and done["warnings"][0]["traversal"] == "night_2"
+    _report_build({**result, "calibration": {}}, progress_json=False)  # no self-check ran
+    assert capsys.readouterr().err == ""

@@ -252,3 +252,52 @@ def calibration_report(
         observed=tuple(observed_confidence(scores).tolist()),
         observed_tie_aware=tuple(observed_confidence(scores, tie_aware=True, seed=seed).tolist()),
     )
+
+
+#: Bands a held-out traversal's observed coverage is held to: the issue's real-data band
+#: at 0.95, +-10 points at 0.68. Outside them the model is not a small sampling miss away
+#: from calibrated for fixes like that traversal's.
+COVERAGE_BANDS: Mapping[float, tuple[float, float]] = {0.68: (0.58, 0.78), 0.95: (0.90, 0.99)}
+
+
+@dataclass(frozen=True, slots=True)
+class CoverageWarning:
+    """One level at which observed coverage left its band.
+
+    verdict : "overconfident" (fewer errors inside the c-region than c: the regions are
+        too small, the dangerous side) or "conservative" (too many: too large)
+    """
+
+    level: float
+    observed: float
+    band: tuple[float, float]
+    verdict: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "level": self.level,
+            "observed": self.observed,
+            "band": list(self.band),
+            "verdict": self.verdict,
+        }
+
+
+def coverage_warnings(
+    coverage: Mapping[Any, float],
+    bands: Mapping[float, tuple[float, float]] = COVERAGE_BANDS,
+) -> list[CoverageWarning]:
+    """The levels of ``coverage`` ({level: observed}, keys floats or their strings, as
+    in :meth:`CalibrationReport.to_dict`) whose observed coverage is outside ``bands``;
+    levels without a band, or missing from ``coverage``, are not judged."""
+    observed = {round(float(k), 10): float(v) for k, v in coverage.items()}
+    out = []
+    for level, (lo, hi) in sorted(bands.items()):
+        p = observed.get(round(float(level), 10))
+        if p is None or lo <= p <= hi:
+            continue
+        out.append(
+            CoverageWarning(
+                float(level), p, (lo, hi), "overconfident" if p < lo else "conservative"
+            )
+        )
+    return out

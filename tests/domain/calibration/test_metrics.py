@@ -9,6 +9,7 @@ from app.domain.calibration.metrics import (
     bootstrap_ece,
     calibration_report,
     coverage_at,
+    coverage_warnings,
     expected_calibration_error,
     inclusion,
     observed_confidence,
@@ -125,3 +126,15 @@ def test_report_and_subsets(rng: np.random.Generator) -> None:
             np.ones((3, 2)),
             np.ones((3, 2)),
         )
+
+
+def test_coverage_warnings_judge_each_banded_level() -> None:
+    assert coverage_warnings({0.68: 0.70, 0.95: 0.95, 0.997: 0.5}) == []  # 0.997 has no band
+    over, cons = coverage_warnings({"0.68": 0.05, "0.95": 1.0, "0.997": 1.0})
+    assert (over.level, over.verdict, over.observed) == (0.68, "overconfident", 0.05)
+    assert (cons.level, cons.verdict, cons.band) == (0.95, "conservative", (0.90, 0.99))
+    assert coverage_warnings({0.95: 0.899})[0].verdict == "overconfident"
+    assert coverage_warnings({0.95: 0.90}) == coverage_warnings({0.95: 0.99}) == []  # edges in
+    assert coverage_warnings({}) == []  # nothing scored, nothing judged
+    assert cons.to_dict() == {"level": 0.95, "observed": 1.0, "band": [0.90, 0.99],
+                              "verdict": "conservative"}  # fmt: skip
