@@ -111,13 +111,19 @@ def tables(summary: dict[str, Any]) -> str:
                     f"| {q} | {kind} | {reading} | {pct(m['ece'])} [{_ci(ci)}] "
                     f"| {pct(m['ece_tie_aware'])} [{_ci(ci_t)}] | {cov} |"
                 )
-    lines += ["", "| held out | method | d_err m | cred 0.68 / 0.95 / 0.997 |", "|---|---|---|---|"]
+    lines += ["", "| held out | method | d_err m [95% CI] | cred 0.68 / 0.95 / 0.997 | cred 0.68 95% CI |",
+              "|---|---|---|---|---|"]  # fmt: skip
     for q, s in summary.items():
         for method, m in s["filters"].items():
             if not isinstance(m, dict) or "d_err_m" not in m:
                 continue
             cred = " / ".join(f"{m['credibility'][k]:.3f}" for k in ("0.68", "0.95", "0.997"))
-            lines.append(f"| {q} | {method} | {m['d_err_m']:.2f} | {cred} |")
+            d_ci = m.get("d_err_ci_m") or [None, None]
+            c_ci = (m.get("credibility_ci") or {}).get("0.68") or [None, None]
+            d_txt = "n/a" if d_ci[0] is None else f"{d_ci[0]:.2f}, {d_ci[1]:.2f}"
+            lines.append(
+                f"| {q} | {method} | {m['d_err_m']:.2f} [{d_txt}] | {cred} | {_ci(c_ci)} |"
+            )
     return "\n".join(lines)
 
 

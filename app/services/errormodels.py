@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.domain.calibration.metrics import calibration_report, coverage_warnings
+from app.domain.calibration.metrics import block_length, calibration_report, coverage_warnings
 from app.domain.calibration.plots import ece_table_markdown, reliability_diagram
 from app.domain.condition import ConditionClassifier, image_statistics
 from app.domain.error_model.base import Uncertainty
@@ -248,12 +248,20 @@ def fit_models(
     return models
 
 
+#: seconds of consecutive fixes per bootstrap block: a held-out traversal's errors persist
+#: (its offset against the map), so its intervals resample runs, not single fixes
+BOOTSTRAP_BLOCK_S = 30.0
+
+
 def score(
-    models: dict[str, TraversalErrorModel], records: ErrorRecords, kind: str
+    models: dict[str, TraversalErrorModel], records: ErrorRecords, kind: str, block: int = 1
 ) -> dict[str, Any]:
-    report = calibration_report(score_records(models, records, kind=kind))
+    """Calibration figures of ``records`` (in time order when ``block`` > 1: the
+    intervals resample runs of ``block`` consecutive fixes)."""
+    report = calibration_report(score_records(models, records, kind=kind), block=block)
     d = report.to_dict()
     return {
+        "bootstrap_block": d["bootstrap_block"],
         "ece": d["ece"],
         "ece_ci": d["ece_ci"],
         "ece_tie_aware": d["ece_tie_aware"],
@@ -281,13 +289,19 @@ def evaluate_heldout(
     out: dict[str, Any] = {}
     for q in queries:
         recs = ws.heldout_records(q, database, clf, stride=query_stride, from_pairs=from_pairs)
+        times = ws.bundle.table(q).timestamp[:: max(query_stride, 1)][recs.ok]
+        block = block_length(times, BOOTSTRAP_BLOCK_S)
         out[q] = {
             "n": int(recs.ok.sum()),
             "no_fix_rate": float(recs.no_fix_rate),
             "condition": ws.bundle.info(q).condition,
         }
         out[q].update(
-            {kind: score(models, recs, kind) for kind in KINDS if kind == "gaussian" or config.gmm}
+            {
+                kind: score(models, recs, kind, block=block)
+                for kind in KINDS
+                if kind == "gaussian" or config.gmm
+            }
         )
     return out
 

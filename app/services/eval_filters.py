@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from app.domain.calibration.metrics import block_length, bootstrap_mean_ci
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.filters import (
     FILTER_PRESETS,
@@ -45,6 +46,7 @@ from app.domain.filters.credibility import belief_position, credible_level
 from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
 from app.services.crossval import QueryRun, ego_error
 from app.services.errormodels import (
+    BOOTSTRAP_BLOCK_S,
     Workspace,
     condition_statistics,
     fit_condition_classifier,
@@ -84,6 +86,23 @@ class FilterRun:
     def credibility(self) -> dict[str, float | None]:
         lv = self.level_of_truth[self.started]
         return {str(c): float(np.mean(lv <= c)) if lv.size else None for c in LEVELS}
+
+    def intervals(self, truth: npt.NDArray[np.float64], block: int) -> dict[str, Any]:
+        """95 % circular-block-bootstrap intervals of d_err and the credibility (runs of
+        ``block`` consecutive scored frames: the track's errors persist, so frames are
+        not independent draws); None where nothing was scored."""
+        s = self.started
+        if not s.any():
+            return {"d_err_ci_m": None, "credibility_ci": dict.fromkeys(map(str, LEVELS))}
+        dist = np.linalg.norm(self.mean_xy[s] - truth[s], axis=1)
+        inside = self.level_of_truth[s][:, None] <= np.asarray(LEVELS)[None, :]
+        lo, hi = bootstrap_mean_ci(np.column_stack([dist, inside]), block=block)
+        return {
+            "d_err_ci_m": [float(lo[0]), float(hi[0])],
+            "credibility_ci": {
+                str(c): [float(lo[1 + i]), float(hi[1 + i])] for i, c in enumerate(LEVELS)
+            },
+        }
 
 
 def motion_preset(run: QueryRun) -> SpfConfig:
@@ -273,10 +292,13 @@ def evaluate_filters(
             (model_noise(run, models, est, "gmm", persistent=False), True, INDEPENDENT[1]),
         ]
         runs = [run_filter(run, noise, spf_cfg, gsf, name) for noise, gsf, name in specs]
+        block = block_length(run.timestamp, BOOTSTRAP_BLOCK_S)
         report[q] = {
             r.method: {
                 "d_err_m": r.d_err(run.true_xy),
                 "credibility": r.credibility(),
+                **r.intervals(run.true_xy, block),
+                "bootstrap_block": block,
                 "n_scored": int(r.started.sum()),
                 "n_rejected": r.n_rejected,
                 "n_restarts": r.n_restarts,

@@ -54,6 +54,39 @@ def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
             )
             cells.append(f"{_num(r['d_err_m'], '{:.2f}')} | {cred}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n" + _intervals_markdown(report, queries)
+
+
+def _span(ci: list[float] | None, fmt: str, scale: float = 1.0) -> str:
+    return "n/a" if ci is None else f"{fmt.format(scale * ci[0])}-{fmt.format(scale * ci[1])}"
+
+
+def _intervals_markdown(report: dict[str, Any], queries: list[str]) -> str:
+    """95 % intervals of the same figures (reports from before they existed: none)."""
+    first = {q: next((r for r in report[q].values() if "d_err_ci_m" in r), None) for q in queries}
+    if any(r is None for r in first.values()):
+        return ""
+    blocks = ", ".join(f"{q} {r['bootstrap_block']}" for q, r in first.items() if r)
+    lines = [
+        "",
+        "95 % intervals: circular block bootstrap over runs of ~30 s of consecutive frames "
+        f"(frames per run: {blocks}); a track's errors persist, so its frames are not "
+        "independent draws.",
+        "",
+        "| Method | " + " | ".join(f"{q} d_err (m) | cov-credibility (%)" for q in queries) + " |",
+        "|---|" + "---:|---|" * len(queries),
+    ]
+    for key, name in METHOD_NAMES.items():
+        if any(key not in report[q] for q in queries):
+            continue
+        cells = []
+        for q in queries:
+            r = report[q][key]
+            cred = " / ".join(
+                _span(r["credibility_ci"][c], "{:.0f}", 100.0) for c in ("0.68", "0.95", "0.997")
+            )
+            cells.append(f"{_span(r['d_err_ci_m'], '{:.2f}')} | {cred}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

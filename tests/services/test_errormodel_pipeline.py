@@ -82,6 +82,8 @@ def test_evaluate_calibration_cli_prints_the_documented_shape(tiny: Path) -> Non
             assert 0.0 <= r[kind]["ece"] <= 1.0
             assert set(r[kind]["coverage"]) == {"0.68", "0.95", "0.997"}
             assert all(0.0 <= v <= 1.0 for v in r[kind]["coverage"].values())
+            lo, hi = r[kind]["ece_ci"]
+            assert r[kind]["bootstrap_block"] >= 1 and lo <= hi
 
 
 METHOD_NAMES = ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf")
@@ -101,7 +103,13 @@ def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path
         assert m["d_err_m"] >= 0.0
         assert set(m["credibility"]) == {"0.68", "0.95", "0.997"}
         assert all(0.0 <= v <= 1.0 for v in m["credibility"].values())
+        lo, hi = m["d_err_ci_m"]  # block-bootstrap intervals around the figures
+        assert lo <= m["d_err_m"] <= hi and m["bootstrap_block"] >= 1
+        for c, (lo, hi) in m["credibility_ci"].items():
+            assert 0.0 <= lo <= m["credibility"][c] <= hi <= 1.0
     assert any(p.suffix == ".png" for p in out.rglob("*"))
+    table = next(out.glob("*.md")).read_text()
+    assert "95 % intervals: circular block bootstrap" in table
     assert all(methods[name]["n_rejected"] == 0 for name in METHOD_NAMES)  # gate off
 
 

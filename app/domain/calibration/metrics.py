@@ -149,6 +149,63 @@ def expected_calibration_error(
     return float(np.mean(np.abs(p[mask] - scores.levels[mask])))
 
 
+def bootstrap_indices(
+    n: int, n_boot: int, rng: np.random.Generator, block: int = 1
+) -> npt.NDArray[np.intp]:
+    """Resampled row indices (n_boot, n) for a bootstrap of n ordered rows.
+
+    ``block`` 1: rows drawn independently. ``block`` b > 1: the circular block bootstrap
+    (Politis and Romano): ceil(n / b) runs of b consecutive rows (wrapping at the end)
+    from uniform starts, cut to n rows. Rows in time order whose errors persist (a
+    traversal's fixes share an offset for many frames) are not n independent draws; an
+    independent resample then reports an interval far narrower than the data support.
+    """
+    if n <= 0:
+        return np.zeros((n_boot, 0), dtype=np.intp)
+    b = int(min(max(block, 1), n))
+    if b == 1:
+        return rng.integers(0, n, size=(n_boot, n))
+    k = -(-n // b)
+    starts = rng.integers(0, n, size=(n_boot, k, 1))
+    return np.asarray(((starts + np.arange(b)) % n).reshape(n_boot, k * b)[:, :n], dtype=np.intp)
+
+
+def block_length(timestamps: npt.ArrayLike, seconds: float) -> int:
+    """Rows per bootstrap block: ``seconds`` at the median spacing of ``timestamps``
+    (at least 1)."""
+    t = np.asarray(timestamps, dtype=np.float64)
+    steps = np.diff(t)
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    if seconds <= 0 or steps.size == 0:
+        return 1
+    return max(int(round(seconds / float(np.median(steps)))), 1)
+
+
+def bootstrap_mean_ci(
+    values: npt.ArrayLike,
+    *,
+    block: int = 1,
+    n_boot: int = 1000,
+    ci: float = 0.95,
+    seed: int = 0,
+) -> tuple[FloatArray, FloatArray]:
+    """Percentile interval (lo, hi) of the column means of ``values`` (N,) or (N, K),
+    rows resampled by :func:`bootstrap_indices` (fixed seed); NaN when N = 0."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape[0] == 0:
+        nan = np.full(v.shape[1:], np.nan)
+        return nan, nan.copy()
+    cols = v.reshape(v.shape[0], -1)
+    rng = np.random.default_rng(seed)
+    means = np.empty((n_boot, cols.shape[1]))
+    for start in range(0, n_boot, 100):
+        idx = bootstrap_indices(cols.shape[0], min(100, n_boot - start), rng, block)
+        means[start : start + idx.shape[0]] = cols[idx].mean(axis=1)
+    alpha = 0.5 * (1.0 - ci)
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha], axis=0)
+    return lo.reshape(v.shape[1:]), hi.reshape(v.shape[1:])
+
+
 def bootstrap_ece(
     scores: CoverageScores,
     *,
@@ -157,8 +214,11 @@ def bootstrap_ece(
     n_boot: int = 1000,
     ci: float = 0.95,
     seed: int = 0,
+    block: int = 1,
 ) -> tuple[float, float]:
-    """Percentile bootstrap interval (lo, hi) of the ECE, resampling errors (fixed seed).
+    """Percentile bootstrap interval (lo, hi) of the ECE, resampling errors (fixed seed);
+    ``block`` > 1 resamples runs of that many consecutive errors (scores in time order,
+    :func:`bootstrap_indices`).
 
     Ties are broken once (same ``seed``) and the decided inclusions are resampled.
     """
@@ -170,7 +230,7 @@ def bootstrap_ece(
     rng = np.random.default_rng(seed)
     eces = np.empty(n_boot)
     for start in range(0, n_boot, 100):
-        idx = rng.integers(0, scores.n, size=(min(100, n_boot - start), scores.n))
+        idx = bootstrap_indices(scores.n, min(100, n_boot - start), rng, block)
         p = inc[idx].mean(axis=1)  # (b, L)
         eces[start : start + idx.shape[0]] = np.abs(p - lv[None, :]).mean(axis=1)
     alpha = 0.5 * (1.0 - ci)
@@ -220,10 +280,12 @@ class CalibrationReport:
     levels: tuple[float, ...]
     observed: tuple[float, ...]
     observed_tie_aware: tuple[float, ...]
+    bootstrap_block: int = 1  # rows per resampled run behind the intervals (1: independent)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "n": self.n,
+            "bootstrap_block": self.bootstrap_block,
             "ece": self.ece,
             "ece_ci": list(self.ece_ci),
             "ece_tie_aware": self.ece_tie_aware,
@@ -237,20 +299,24 @@ class CalibrationReport:
 
 
 def calibration_report(
-    scores: CoverageScores, *, n_boot: int = 1000, seed: int = 0
+    scores: CoverageScores, *, n_boot: int = 1000, seed: int = 0, block: int = 1
 ) -> CalibrationReport:
-    """ECE (plain and tie-aware, with bootstrap intervals), coverage and sharpness."""
+    """ECE (plain and tie-aware, with bootstrap intervals; ``block`` as in
+    :func:`bootstrap_ece`), coverage and sharpness."""
     return CalibrationReport(
         n=scores.n,
         ece=expected_calibration_error(scores),
-        ece_ci=bootstrap_ece(scores, n_boot=n_boot, seed=seed),
+        ece_ci=bootstrap_ece(scores, n_boot=n_boot, seed=seed, block=block),
         ece_tie_aware=expected_calibration_error(scores, tie_aware=True, seed=seed),
-        ece_tie_aware_ci=bootstrap_ece(scores, tie_aware=True, n_boot=n_boot, seed=seed),
+        ece_tie_aware_ci=bootstrap_ece(
+            scores, tie_aware=True, n_boot=n_boot, seed=seed, block=block
+        ),
         coverage=coverage_at(scores),
         sharpness=sharpness(scores),
         levels=tuple(scores.levels.tolist()),
         observed=tuple(observed_confidence(scores).tolist()),
         observed_tie_aware=tuple(observed_confidence(scores, tie_aware=True, seed=seed).tolist()),
+        bootstrap_block=max(int(block), 1),
     )
 
 

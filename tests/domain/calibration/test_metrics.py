@@ -6,7 +6,10 @@ import pytest
 from app.domain.calibration.metrics import (
     ECE_LEVELS,
     CoverageScores,
+    block_length,
     bootstrap_ece,
+    bootstrap_indices,
+    bootstrap_mean_ci,
     calibration_report,
     coverage_at,
     coverage_warnings,
@@ -138,3 +141,55 @@ def test_coverage_warnings_judge_each_banded_level() -> None:
     assert coverage_warnings({}) == []  # nothing scored, nothing judged
     assert cons.to_dict() == {"level": 0.95, "observed": 1.0, "band": [0.90, 0.99],
                               "verdict": "conservative"}  # fmt: skip
+
+
+def test_block_bootstrap_indices_are_wrapped_runs() -> None:
+    rng = np.random.default_rng(0)
+    iid = bootstrap_indices(50, 20, rng)
+    assert iid.shape == (20, 50) and iid.min() >= 0 and iid.max() < 50
+    runs = bootstrap_indices(50, 20, rng, block=8)
+    assert runs.shape == (20, 50)
+    steps = np.diff(runs, axis=1)[:, :7]  # inside the first run: consecutive, wrapping
+    assert np.all((steps == 1) | (steps == -49))
+    again = bootstrap_indices(50, 20, np.random.default_rng(3), block=8)
+    np.testing.assert_array_equal(again, bootstrap_indices(50, 20, np.random.default_rng(3), 8))
+    assert bootstrap_indices(5, 2, rng, block=100).shape == (2, 5)  # block capped at n
+    assert bootstrap_indices(0, 2, rng, block=4).shape == (2, 0)
+
+
+def test_block_length_from_timestamps() -> None:
+    assert block_length(np.arange(0, 100, 0.11), 30.0) == 273
+    assert block_length([0.0, 1.67, 3.34, np.nan, 6.68], 30.0) == 18
+    assert block_length([0.0], 30.0) == block_length(np.arange(5.0), 0.0) == 1
+
+
+def test_block_intervals_cover_a_persistent_mean_that_independent_ones_miss() -> None:
+    """Rows of runs sharing an offset (a traversal's fixes): the truth is the population
+    mean 0; an independent resample is ~sqrt(run length) too narrow and misses it."""
+    rng = np.random.default_rng(1)
+    hit = {1: 0, 100: 0}
+    width = {1: [], 100: []}
+    for _ in range(40):
+        x = np.repeat(rng.normal(size=10), 100) + 0.1 * rng.normal(size=1000)
+        for block in hit:
+            lo, hi = bootstrap_mean_ci(x, block=block, n_boot=400)
+            hit[block] += int(lo <= 0.0 <= hi)
+            width[block].append(float(hi - lo))
+    assert hit[100] >= 28 and hit[1] <= 12  # block: ~90 % coverage; independent: ~20 %
+    assert np.median(width[100]) > 5 * np.median(width[1])
+    lo, hi = bootstrap_mean_ci(np.column_stack([np.zeros(30), np.ones(30)]), block=5)
+    np.testing.assert_array_equal(lo, [0.0, 1.0])  # columns kept apart
+    assert np.all(np.isnan(bootstrap_mean_ci(np.zeros((0, 3)))[0]))
+
+
+def test_block_bootstrap_ece_is_wider_on_persistent_errors(rng: np.random.Generator) -> None:
+    n = 600  # a calibrated model on errors that come in runs of 60 fixes
+    u = np.repeat(rng.uniform(size=(10, 1)), 60, axis=0)
+    scores = CoverageScores.from_inside(
+        np.asarray(ECE_LEVELS), u <= np.asarray(ECE_LEVELS)[None, :]
+    )
+    lo1, hi1 = bootstrap_ece(scores, n_boot=300)
+    lo60, hi60 = bootstrap_ece(scores, n_boot=300, block=60)
+    assert hi60 - lo60 > 2 * (hi1 - lo1)
+    assert calibration_report(scores, n_boot=50, block=60).to_dict()["bootstrap_block"] == 60
+    assert scores.n == n
