@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ import numpy as np  # noqa: E402
 
 from app.storage.atomic import atomic_write_json  # noqa: E402
 
+LEVEL_KEYS = ("0.68", "0.95", "0.997")
 METHOD_NAMES = {
     "baseline+spf": "Baseline+SPF",
     "gaussian+spf": "Gaussian+SPF",
@@ -42,19 +44,30 @@ def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
         "",
         head + " |",
         "|---|" + "---:|---|" * len(queries),
+        *_method_rows(report, queries, _figures),
     ]
-    for key, name in METHOD_NAMES.items():
-        if any(key not in report[q] for q in queries):
-            continue
-        cells = []
-        for q in queries:
-            r = report[q][key]
-            cred = " / ".join(
-                _num(r["credibility"][c], "{:.1f}", 100.0) for c in ("0.68", "0.95", "0.997")
-            )
-            cells.append(f"{_num(r['d_err_m'], '{:.2f}')} | {cred}")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n" + _intervals_markdown(report, queries)
+
+
+def _figures(r: dict[str, Any]) -> str:
+    cred = " / ".join(_num(r["credibility"][c], "{:.1f}", 100.0) for c in LEVEL_KEYS)
+    return f"{_num(r['d_err_m'], '{:.2f}')} | {cred}"
+
+
+def _intervals(r: dict[str, Any]) -> str:
+    cred = " / ".join(_span(r["credibility_ci"][c], "{:.0f}", 100.0) for c in LEVEL_KEYS)
+    return f"{_span(r['d_err_ci_m'], '{:.2f}')} | {cred}"
+
+
+def _method_rows(
+    report: dict[str, Any], queries: list[str], cell: Callable[[dict[str, Any]], str]
+) -> list[str]:
+    """One row per method every query has, ``cell`` giving its two columns per query."""
+    return [
+        f"| {name} | " + " | ".join(cell(report[q][key]) for q in queries) + " |"
+        for key, name in METHOD_NAMES.items()
+        if all(key in report[q] for q in queries)
+    ]
 
 
 def _span(ci: list[float] | None, fmt: str, scale: float = 1.0) -> str:
@@ -75,18 +88,8 @@ def _intervals_markdown(report: dict[str, Any], queries: list[str]) -> str:
         "",
         "| Method | " + " | ".join(f"{q} d_err (m) | cov-credibility (%)" for q in queries) + " |",
         "|---|" + "---:|---|" * len(queries),
+        *_method_rows(report, queries, _intervals),
     ]
-    for key, name in METHOD_NAMES.items():
-        if any(key not in report[q] for q in queries):
-            continue
-        cells = []
-        for q in queries:
-            r = report[q][key]
-            cred = " / ".join(
-                _span(r["credibility_ci"][c], "{:.0f}", 100.0) for c in ("0.68", "0.95", "0.997")
-            )
-            cells.append(f"{_span(r['d_err_ci_m'], '{:.2f}')} | {cred}")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
