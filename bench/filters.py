@@ -26,6 +26,13 @@ ERROR_MIXTURE = GaussianMixture(
     np.stack([np.diag([1.0, 2.0]), np.array([[6.0, 1.5], [1.5, 3.0]]), np.eye(2) * 12.0]),
 )
 
+# the same with the error model's wrong-place floor as a 4th component (1e-5, 200 m)
+FLOORED = GaussianMixture(
+    np.append(ERROR_MIXTURE.weights * (1.0 - 1e-5), 1e-5),
+    np.vstack([ERROR_MIXTURE.means, np.zeros((1, 2))]),
+    np.concatenate([ERROR_MIXTURE.covs, (np.eye(2) * 200.0**2)[None]]),
+)
+
 
 def time_us(fn: Callable[[int], object], repeats: int, warmup: int = 20) -> tuple[float, float]:
     for i in range(warmup):
@@ -73,6 +80,10 @@ def cases(n: int) -> list[tuple[str, Callable[[int], object]]]:
         for _ in range(n + 100)
     ]
 
+    floored = [
+        Measurement(m.timestamp, m.position, ERROR_MIXTURE.moment_matched(), FLOORED) for m in later
+    ]
+
     w = rng.dirichlet(np.ones(6))
     means = gsf_b.mixture.means[rng.integers(0, 2, 6)] + rng.normal(scale=0.5, size=(6, 5))
     covs = np.stack([gsf_b.mixture.covs[0]] * 6)
@@ -84,6 +95,10 @@ def cases(n: int) -> list[tuple[str, Callable[[int], object]]]:
     return [
         ("SPF predict+update", lambda i: spf.update(spf_b, later[i])),
         ("GSF (2x3) predict+update", lambda i: gsf.update(gsf_b, later[i])),
+        (
+            "GSF (2x4, 3 + wrong-place floor) predict+update",
+            lambda i: gsf.update(gsf_b, floored[i]),
+        ),
         (
             "Runnalls reduce 6 -> 2 (5-D)",
             lambda i: reduce_mixture(w, means, covs, 2, state_residual, state_mean),

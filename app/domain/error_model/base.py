@@ -30,7 +30,9 @@ from app.domain.errors import CredlocError
 from app.domain.types import FloatArray, Gaussian, GaussianMixture, Measurement
 
 FORMAT_NAME = "credloc.error_model"
-FORMAT_VERSION = 1
+# 2: a GMM cell may end in the map's wrong-place floor (``floor_weight``), which a
+# reader of 1 would count in the cell's covariance; files of 1 read with no floor
+FORMAT_VERSION = 2
 
 # reserved group key of the model fitted on all of a traversal's records
 POOLED = "*"

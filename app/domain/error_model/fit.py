@@ -63,6 +63,7 @@ from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.gaussian import GaussianErrorModel, fit_gaussian_cells
 from app.domain.error_model.gmm import GmmErrorModel, fit_gmm_cells
 from app.domain.error_model.groups import group_labels
+from app.domain.error_model.mixture_fit import wrong_place_floors
 from app.domain.error_model.persistence import persistent_fraction
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
@@ -256,7 +257,16 @@ def fit_traversal(
     )
     gmm = None
     if config.gmm is not None:
-        gmm_cells = {g: fit_gmm_cells(cs, levels, config.gmm) for g, cs in cells.items()}
+        floors = None
+        if config.gmm.tail_component and config.gmm.wrong_place_floor:
+            # from every traversal's records: wrong places are too rare for one cell
+            floors = wrong_place_floors(
+                ok.err_ego, binning.indices(ok.n_kpm), binning.n_bins, config.gmm.reg_covar
+            )
+        gmm_cells = {
+            g: fit_gmm_cells(cs, levels, config.gmm, floors, config.shrinkage_strength)
+            for g, cs in cells.items()
+        }
         gmm = GmmErrorModel(key, binning, levels, gmm_cells)
     data = describe_records(records, key, config, binning)
     data["persistence"] = {  # about the centre each model's noise is taken about

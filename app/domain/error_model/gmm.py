@@ -64,9 +64,12 @@ from app.domain.error_model.contours import (
 from app.domain.error_model.frames import cov_to_map, mixture_to_map
 from app.domain.error_model.mixture_fit import (
     GmmConfig,
+    WrongPlaceFloor,
     fit_mixture,
     fit_points,
+    fixed_point_weights,
     mixture_second_moment,
+    with_floor,
 )
 from app.domain.types import FloatArray, GaussianMixture
 
@@ -100,11 +103,15 @@ class GmmBinModel:
     eq_radius_raw: FloatArray
     eq_radius_conformal: FloatArray
     norm_quantiles: FloatArray
+    floor_weight: float = 0.0  # > 0: the last component is the map's wrong-place floor
     second_moment: FloatArray = field(init=False, repr=False)
     norm_probs: FloatArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "second_moment", mixture_second_moment(self.mixture))
+        object.__setattr__(self, "floor_weight", float(self.floor_weight))
+        if not 0.0 <= self.floor_weight < 1.0:
+            raise ValueError(f"floor_weight must lie in [0, 1), got {self.floor_weight}")
+        object.__setattr__(self, "second_moment", mixture_second_moment(self.core()))
         n_lv = np.asarray(self.log_thresholds_raw).shape[0]
         for name in (
             "log_thresholds_raw", "log_thresholds_conformal", "mass_above", "mass_at",
@@ -115,6 +122,17 @@ class GmmBinModel:
         q = array_of(self.norm_quantiles, (-1,), "norm_quantiles")
         object.__setattr__(self, "norm_quantiles", q)
         object.__setattr__(self, "norm_probs", np.linspace(0.0, 1.0, q.size))
+
+    def core(self) -> GaussianMixture:
+        """The mixture without the wrong-place floor: what the error is when the fix is
+        not a wrong place. Its second moment is the cell's covariance (the SPF's R and
+        the share a filter carries as persistent), so a floor of weight 1e-5 and a
+        spread of hundreds of metres does not widen every fix."""
+        m = self.mixture
+        if self.floor_weight == 0.0:
+            return m
+        w = m.weights[:-1]
+        return GaussianMixture(fixed_point_weights(w / w.sum()), m.means[:-1], m.covs[:-1])
 
     def thresholds(self, mode: str) -> FloatArray:
         return self.log_thresholds_conformal if mode == "conformal" else self.log_thresholds_raw
@@ -135,6 +153,7 @@ class GmmBinModel:
             "eq_radius_raw": self.eq_radius_raw.tolist(),
             "eq_radius_conformal": finite_or_none(self.eq_radius_conformal),
             "norm_quantiles": self.norm_quantiles.tolist(),
+            "floor_weight": self.floor_weight,
         }
 
     @classmethod
@@ -154,14 +173,34 @@ class GmmBinModel:
             eq_radius_raw=np.asarray(d["eq_radius_raw"], dtype=float),
             eq_radius_conformal=none_to(d["eq_radius_conformal"], np.inf),
             norm_quantiles=np.asarray(d["norm_quantiles"], dtype=float),
+            floor_weight=float(d.get("floor_weight", 0.0)),  # files from before: none
         )
 
 
-def fit_gmm_cell(cell: CellSample, levels: npt.ArrayLike, config: GmmConfig) -> GmmBinModel:
-    """Fit one cell: mixture, raw and conformal HDR thresholds, areas, norm CDF."""
+def fit_gmm_cell(
+    cell: CellSample,
+    levels: npt.ArrayLike,
+    config: GmmConfig,
+    floor: WrongPlaceFloor | None = None,
+    strength: float = 0.0,
+) -> GmmBinModel:
+    """Fit one cell: mixture, raw and conformal HDR thresholds, areas, norm CDF.
+
+    ``floor``: a cell whose mixture has no component a quarter as broad as the map's
+    wrong-place spread (its errors held no wrong place) still gets the map's
+    wrong-place component, shrunk by its own evidence (``mixture_fit.with_floor``,
+    ``strength`` pseudo-records): that none of 200 fixes was a wrong place does not
+    make the 201st certain, and a mixture without such a component makes a
+    Gaussian-sum filter follow a 370 m jump as if it were +-5 m.
+    """
     lv = check_levels(levels)
     points = fit_points(cell, config.max_fit_points, config.random_state)
     mixture, converged, bic = fit_mixture(points, config)
+    floor_weight = 0.0
+    if floor is not None and config.tail_component:
+        broadest = float(np.max(np.trace(mixture.covs, axis1=1, axis2=2)))
+        if broadest < 0.25 * float(np.trace(floor.cov)):
+            mixture, floor_weight = with_floor(mixture, floor, cell.n_effective, strength)
     draws, draw_logp = sample_with_log_density(mixture, config.hdr_samples, config.hdr_seed)
     # the same quantile rule as contours.hdr_log_thresholds, on the same draws
     raw = np.asarray(np.quantile(np.sort(draw_logp), 1.0 - lv))
@@ -184,14 +223,23 @@ def fit_gmm_cell(cell: CellSample, levels: npt.ArrayLike, config: GmmConfig) -> 
         eq_radius_raw=np.sqrt(hdr_areas(draw_logp, raw) / np.pi),
         eq_radius_conformal=np.sqrt(hdr_areas(draw_logp, conf) / np.pi),
         norm_quantiles=np.quantile(norms, np.linspace(0.0, 1.0, config.norm_knots)),
+        floor_weight=floor_weight,
     )
 
 
 def fit_gmm_cells(
-    cells: Sequence[CellSample], levels: npt.ArrayLike, config: GmmConfig
+    cells: Sequence[CellSample],
+    levels: npt.ArrayLike,
+    config: GmmConfig,
+    floors: Sequence[WrongPlaceFloor] | None = None,
+    strength: float = 0.0,
 ) -> tuple[GmmBinModel, ...]:
-    """Fit the cells of one group (no monotone rule: regions are shapes, not radii)."""
-    return tuple(fit_gmm_cell(c, levels, config) for c in cells)
+    """Fit the cells of one group (no monotone rule: regions are shapes, not radii);
+    ``floors`` per bin (see :func:`fit_gmm_cell`)."""
+    return tuple(
+        fit_gmm_cell(c, levels, config, None if floors is None else floors[b], strength)
+        for b, c in enumerate(cells)
+    )
 
 
 # ---------------------------------------------------------------- the model

@@ -46,6 +46,7 @@ class GmmConfig:
     max_fit_points: int = 4000
     tail_component: bool = True
     tail_level: float = 0.999
+    wrong_place_floor: bool = True  # every cell can explain a wrong place (fit_gmm_cell)
     hdr_samples: int = 20_000
     hdr_seed: int = 0
     norm_knots: int = 257
@@ -61,7 +62,7 @@ class GmmConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GmmConfig:
-        return cls(**d)
+        return cls(**{"wrong_place_floor": False, **d})  # files from before had none
 
 
 def fit_points(cell: CellSample, max_points: int, seed: int) -> FloatArray:
@@ -199,3 +200,68 @@ def mixture_second_moment(mixture: GaussianMixture) -> FloatArray:
         "k,ki,kj->ij", mixture.weights, m, m
     )
     return np.asarray(0.5 * (out + out.T))
+
+
+# ---------------------------------------------------------------- the wrong-place floor
+
+FAR_FACTOR = 10.0  # an error beyond 10x the map's median error is a wrong place
+
+
+@dataclass(frozen=True, slots=True)
+class WrongPlaceFloor:
+    """The map-wide chance that a fix in one n_kpm bin is a wrong place, and its spread.
+
+    ``rate`` is the Jeffreys estimate ``(n_far + 1/2) / (n + 1)`` over every traversal's
+    records in the bin, made non-increasing in n_kpm (a fix with more verified matches
+    is never likelier to be a wrong place); ``cov`` the zero-mean second moment of all
+    far errors of the map (isotropic).
+    """
+
+    rate: float
+    cov: FloatArray
+
+
+def wrong_place_floors(
+    err: FloatArray, bins: npt.NDArray[np.intp], n_bins: int, floor: float
+) -> list[WrongPlaceFloor]:
+    """Per bin floors from every record's error (n, 2) and bin index (n,).
+
+    Far = beyond ``FAR_FACTOR`` times the median error norm (at least 10 x sqrt(floor));
+    with no far error anywhere the spread is that radius times 10.
+    """
+    norms = np.hypot(err[:, 0], err[:, 1])
+    radius = max(FAR_FACTOR * float(np.median(norms)) if norms.size else 0.0, 10.0 * np.sqrt(floor))
+    far = norms > radius
+    spread = float(np.mean(norms[far] ** 2)) / 2.0 if far.any() else (10.0 * radius) ** 2
+    n = np.bincount(bins, minlength=n_bins).astype(float)
+    k = np.bincount(bins[far], minlength=n_bins).astype(float)
+    rate = _non_increasing((k + 0.5) / (n + 1.0), n + 1.0)
+    cov = max(spread, floor) * np.eye(2)
+    return [WrongPlaceFloor(float(r), cov) for r in rate]
+
+
+def _non_increasing(values: FloatArray, weights: FloatArray) -> FloatArray:
+    """Weighted least-squares non-increasing fit (pool adjacent violators)."""
+    blocks: list[list[float]] = []  # [value, weight, count]
+    for v, w in zip(values.tolist(), weights.tolist(), strict=True):
+        blocks.append([v, w, 1])
+        while len(blocks) > 1 and blocks[-2][0] < blocks[-1][0]:
+            v2, w2, c2 = blocks.pop()
+            v1, w1, c1 = blocks[-1]
+            blocks[-1] = [(v1 * w1 + v2 * w2) / (w1 + w2), w1 + w2, c1 + c2]
+    return np.asarray([v for v, _, c in blocks for _ in range(int(c))], dtype=np.float64)
+
+
+def with_floor(
+    mixture: GaussianMixture, floor: WrongPlaceFloor, n_effective: float, strength: float
+) -> tuple[GaussianMixture, float]:
+    """``mixture`` with the floor as its last component, weight
+    ``strength * rate / (n_effective + strength)`` (the cell's zero far errors among
+    n_effective shrink the map's rate); ``(mixture, 0.0)`` unchanged when the weight is 0."""
+    w = strength * floor.rate / (max(n_effective, 0.0) + strength) if strength > 0 else 0.0
+    if w <= 0.0:
+        return mixture, 0.0
+    weights = fixed_point_weights(np.append(mixture.weights * (1.0 - w), w))
+    means = np.vstack([mixture.means, np.zeros((1, 2))])
+    covs = np.concatenate([mixture.covs, floor.cov[None]])
+    return GaussianMixture(weights, means, covs), float(weights[-1])

@@ -132,3 +132,68 @@ def test_shrunk_cells_are_resampled_deterministically(rng: np.random.Generator) 
     np.testing.assert_array_equal(a, b)
     assert a.shape[0] == round(cell.n_effective)
     assert np.mean(np.isin(a[:, 0], delta[:100, 0])) == pytest.approx(0.6, abs=0.02)
+
+
+# ---------------------------------------------------------------- the wrong-place floor
+
+
+def test_wrong_place_floors_are_jeffreys_rates_non_increasing_in_n_kpm() -> None:
+    from app.domain.error_model.mixture_fit import wrong_place_floors
+
+    rng = np.random.default_rng(0)
+    err = rng.normal(scale=1.0, size=(400, 2))
+    bins = np.repeat([0, 1, 2, 3], 100)
+    err[[0, 1, 2, 3, 150, 320]] = [[300.0, 0.0]] * 6  # 4 far in bin 0, 1 in bin 1, 1 in bin 3
+    floors = wrong_place_floors(err, bins, 4, floor=0.25)
+    rates = [f.rate for f in floors]
+    assert rates[0] == pytest.approx(4.5 / 101)
+    # bins 1..3 raw (1.5, 0.5, 1.5) / 101 violate the order: pooled to one level
+    assert rates[1] == pytest.approx(1.5 / 101)
+    assert rates[2] == pytest.approx(rates[3]) == pytest.approx(1.0 / 101)
+    np.testing.assert_allclose(floors[0].cov, np.eye(2) * 300.0**2 / 2)  # isotropic
+    clean = wrong_place_floors(err[10:100], bins[:90] * 0, 1, floor=0.25)[0]
+    assert clean.rate == pytest.approx(0.5 / 91)  # none seen: still not zero
+    assert clean.cov[0, 0] > 100.0**2  # far beyond the errors
+
+
+def test_a_clean_cell_gets_the_floor_and_keeps_its_covariance(rng: np.random.Generator) -> None:
+    from app.domain.error_model.gmm import GmmBinModel
+    from app.domain.error_model.mixture_fit import WrongPlaceFloor
+
+    delta = sample_mixture(TRUE, 2000, rng)
+    cell = CellSample.unweighted(delta)
+    floor = WrongPlaceFloor(0.01, np.eye(2) * 200.0**2)
+    plain = fit_gmm_cell(cell, LEVELS, GmmConfig())
+    floored = fit_gmm_cell(cell, LEVELS, GmmConfig(), floor, strength=10.0)
+    assert plain.floor_weight == 0.0
+    assert floored.floor_weight == pytest.approx(10.0 * 0.01 / (2000 + 10.0), rel=1e-6)
+    assert floored.mixture.n_components == plain.mixture.n_components + 1
+    np.testing.assert_allclose(floored.mixture.covs[-1], floor.cov)
+    np.testing.assert_allclose(floored.second_moment, plain.second_moment, rtol=1e-9)
+    # the regions of ordinary errors are the same; a 300 m error is now the floor's
+    np.testing.assert_allclose(
+        floored.log_thresholds_conformal[:-1], plain.log_thresholds_conformal[:-1], atol=0.05
+    )
+    back = GmmBinModel.from_dict(floored.to_dict())
+    assert back.floor_weight == floored.floor_weight
+    np.testing.assert_array_equal(back.second_moment, floored.second_moment)
+    old = {k: v for k, v in plain.to_dict().items() if k != "floor_weight"}
+    assert GmmBinModel.from_dict(old).floor_weight == 0.0  # files from before
+
+
+def test_a_cell_with_its_own_wrong_places_gets_no_second_floor(rng: np.random.Generator) -> None:
+    from app.domain.error_model.mixture_fit import WrongPlaceFloor
+
+    delta = sample_mixture(TRUE, 2000, rng)
+    delta[:60] = rng.normal(scale=250.0, size=(60, 2))  # 3 % wrong places of its own
+    cell = fit_gmm_cell(CellSample.unweighted(delta), LEVELS, GmmConfig(),
+                        WrongPlaceFloor(0.01, np.eye(2) * 200.0**2), strength=10.0)  # fmt: skip
+    assert cell.floor_weight == 0.0
+    assert np.max(np.trace(cell.mixture.covs, axis1=1, axis2=2)) > 0.25 * 2 * 200.0**2
+
+
+def test_configs_from_before_the_floor_read_without_it() -> None:
+    d = GmmConfig().to_dict()
+    assert d["wrong_place_floor"] is True
+    del d["wrong_place_floor"]
+    assert GmmConfig.from_dict(d).wrong_place_floor is False

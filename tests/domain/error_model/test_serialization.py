@@ -138,3 +138,30 @@ def test_not_json_is_refused() -> None:
         TraversalErrorModel.from_json("{truncated")
     with pytest.raises(ErrorModelFormatError, match="expected a JSON object"):
         TraversalErrorModel.from_json("[1, 2]")
+
+
+def test_a_file_of_format_1_reads_without_the_wrong_place_floor(
+    model: TraversalErrorModel,
+) -> None:
+    d = json.loads(model.to_json())
+    cells = [c for cs in d["gmm"]["groups"].values() for c in cs]
+    assert any(c["floor_weight"] > 0 for c in cells)  # this fit has floors
+
+    def as_format_1(node: Any) -> None:  # what a credloc of format 1 wrote
+        if isinstance(node, dict):
+            if "format_version" in node:
+                node["format_version"] = 1
+            node.pop("floor_weight", None)
+            for v in node.values():
+                as_format_1(v)
+        elif isinstance(node, list):
+            for v in node:
+                as_format_1(v)
+
+    old = copy.deepcopy(d)
+    as_format_1(old)
+    old["config"]["gmm"].pop("wrong_place_floor")
+    back = TraversalErrorModel.from_json(json.dumps(old))
+    assert back.config.gmm is not None and back.config.gmm.wrong_place_floor is False
+    assert back.gmm is not None
+    assert all(c.floor_weight == 0.0 for cs in back.gmm.cells.values() for c in cs)

@@ -230,3 +230,27 @@ def test_gsf_consistent_with_mixture_noise(rng) -> None:
     # the moment-matched innovation has the predictive covariance, so E[NIS] = 2
     assert np.mean(nis) == pytest.approx(2.0, abs=0.3)
     assert np.all(np.abs(observed - DEFAULT_LEVELS) <= [0.05, 0.03, 0.015])
+
+
+def test_a_wrong_place_floor_keeps_the_gsf_from_following_a_far_fix() -> None:
+    """The error model's mixture without a broad component says +-2 m; a fix 370 m away
+    then drags the track hundreds of metres. With the map's wrong-place floor (weight
+    1e-5, 200 m) the pair with the floor explains it and the track stays."""
+    core = GaussianMixture(np.array([0.7, 0.3]), np.zeros((2, 2)),
+                           np.stack([np.eye(2) * 1.0, np.eye(2) * 4.0]))  # fmt: skip
+    floored = GaussianMixture(np.array([0.7 * (1 - 1e-5), 0.3, 1e-5]), np.zeros((3, 2)),
+                              np.stack([np.eye(2), np.eye(2) * 4.0, np.eye(2) * 200.0**2]))  # fmt: skip
+    gsf = GaussianSumFilter(GsfConfig(spf=CONSISTENT))
+    moved = {}
+    for name, mix in (("core", core), ("floored", floored)):
+        belief = gsf.initialize(Measurement(0.0, np.zeros(2), core.moment_matched(), core), 0.0)
+        for k in range(1, 6):  # driving east at 10 m/s, fixes on the truth
+            xy = np.array([10.0 * 0.5 * k, 0.0])
+            belief = gsf.update(
+                belief, Measurement(0.5 * k, xy, core.moment_matched(), mix)
+            ).posterior
+        far = Measurement(3.0, np.array([30.0, 370.0]), core.moment_matched(), mix)
+        after = gsf.update(belief, far).posterior.summary().mean[:2]
+        moved[name] = float(np.linalg.norm(after - np.array([30.0, 0.0])))
+    assert moved["core"] > 50.0
+    assert moved["floored"] < 1.0
