@@ -31,6 +31,11 @@ class MixtureComponent(BaseModel):
     weight: float = Field(gt=0.0, le=1.0)
     mean: list[float] = Field(min_length=2, max_length=2, description="error mean (m), map frame")
     covariance: list[list[float]]
+    wrong_place: bool = Field(
+        False,
+        description="the map's wrong-place floor (as /v1/localize marks it): fused, but left "
+        "out of the covariance a fix without one gets",
+    )
 
     _cov = field_validator("covariance")(_check_cov)
 

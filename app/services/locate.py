@@ -164,12 +164,7 @@ def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:
         "insufficient_levels": [
             str(c) for c, s in zip(g.levels.tolist(), g.status, strict=True) if s == "insufficient"
         ],
-        "gmm": None
-        if m is None
-        else [
-            {"weight": float(w), "mean": mu.tolist(), "covariance": c.tolist()}
-            for w, mu, c in zip(m.mixture.weights, m.mixture.means, m.mixture.covs, strict=True)
-        ],
+        "gmm": None if m is None else _components(m),
         "gaussian_model": uncertainty_dict(g),
         "gmm_model": uncertainty_dict(m),
     }
@@ -182,6 +177,22 @@ def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:
             "gmm": None if m is None else m.prob_within,
         }
     return out
+
+
+def _components(m: Uncertainty) -> list[dict[str, Any]]:
+    """The mixture's components; ``wrong_place`` marks the map's wrong-place floor (the
+    last one when ``floor_weight`` > 0), which ``covariance`` leaves out."""
+    mix = m.mixture
+    floor = mix.n_components - 1 if m.floor_weight > 0.0 else -1
+    return [
+        {
+            "weight": float(w),
+            "mean": mu.tolist(),
+            "covariance": c.tolist(),
+            "wrong_place": i == floor,
+        }
+        for i, (w, mu, c) in enumerate(zip(mix.weights, mix.means, mix.covs, strict=True))
+    ]
 
 
 def _bounds(levels: np.ndarray, bounds: np.ndarray | None) -> dict[str, float | None]:

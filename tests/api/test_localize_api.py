@@ -70,11 +70,21 @@ def test_model_choice_drops_the_other_model(client: TestClient, gardens_point_ma
     g = client.post("/v1/localize", files=files, data={"model": "gmm"}).json()["uncertainty"]
     # model=gmm: the top-level summary is the mixture's, not the Gaussian model's
     assert g["model"] == "gmm" and g["gaussian_model"] is None and g["gmm"] == both["gmm"]
-    w = np.array([c["weight"] for c in g["gmm"]])
-    mu = np.array([c["mean"] for c in g["gmm"]])
-    cov = np.array([c["covariance"] for c in g["gmm"]])
+    # the covariance is the second moment of the mixture without its wrong-place floor
+    # (at most one component, the last, tiny and hundreds of metres wide)
+    floors = [i for i, c in enumerate(g["gmm"]) if c["wrong_place"]]
+    assert floors in ([], [len(g["gmm"]) - 1])
+    core = [c for c in g["gmm"] if not c["wrong_place"]]
+    w = np.array([c["weight"] for c in core])
+    w = w / w.sum()
+    mu = np.array([c["mean"] for c in core])
+    cov = np.array([c["covariance"] for c in core])
     second = np.einsum("k,kij->ij", w, cov + np.einsum("ki,kj->kij", mu, mu))
     np.testing.assert_allclose(g["covariance"], second, rtol=1e-6, atol=1e-9)
+    for i in floors:
+        floor = g["gmm"][i]
+        assert floor["weight"] < 0.01 and floor["mean"] == [0.0, 0.0]
+        assert np.trace(floor["covariance"]) > 25.0 * np.trace(second)
     bounds = [g["bounds_m"][c] for c in ("0.68", "0.95", "0.997")]
     assert all(b is not None and b > 0 for b in bounds) and bounds == sorted(bounds)
     assert g["bounds_m"] != both["bounds_m"]

@@ -59,6 +59,30 @@ def test_fix_with_mixture_only(client: TestClient) -> None:
     assert len(r.json()["posterior"]["components"]) >= 1
 
 
+def test_a_localize_mixture_with_its_wrong_place_floor_round_trips(client: TestClient) -> None:
+    """The /v1/localize ``gmm`` list, floor included, is accepted as a fix's mixture;
+    the floor stays out of the covariance the fix gets, so the track stays tight."""
+    core = [{"weight": 0.7, "mean": [0.0, 0.0], "covariance": [[1.0, 0.0], [0.0, 1.0]],
+             "wrong_place": False},
+            {"weight": 0.3 - 1e-3, "mean": [0.0, 0.0], "covariance": [[4.0, 0.0], [0.0, 4.0]],
+             "wrong_place": False}]  # fmt: skip
+    floor = {"weight": 1e-3, "mean": [0.0, 0.0], "covariance": [[4e4, 0.0], [0.0, 4e4]],
+             "wrong_place": True}  # fmt: skip
+    spread = {}
+    for name, gmm in (
+        ("marked", [*core, floor]),
+        ("unmarked", [*core, {**floor, "wrong_place": False}]),
+    ):
+        sid = client.post("/v1/sessions", json={"vehicle_id": name, "filter": "gsf"}).json()["id"]
+        for k in range(4):
+            r = client.post(f"/v1/sessions/{sid}/fixes", json={
+                "timestamp": float(k), "position": {"x": 10.0 * k, "y": 0.0}, "gmm": gmm,
+                "heading": 0.0, "persistent_fraction": 0.5})  # fmt: skip
+            assert r.status_code == 200, r.text
+        spread[name] = r.json()["posterior"]["credible_area_m2"]["0.68"]
+    assert spread["marked"] < 50.0 < spread["unmarked"]
+
+
 @pytest.mark.parametrize(
     "payload, where",
     [

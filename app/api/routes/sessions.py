@@ -46,8 +46,12 @@ def measurement_of(fix: FixIn) -> Measurement:
     if fix.covariance is not None:
         error = Gaussian(np.zeros(2), np.asarray(fix.covariance))
     else:
-        assert mixture is not None
-        error = mixture.moment_matched()
+        assert fix.gmm is not None
+        core = [c for c in fix.gmm if not c.wrong_place] or fix.gmm
+        w = np.array([c.weight for c in core])
+        error = GaussianMixture(
+            w / w.sum(), np.array([c.mean for c in core]), np.array([c.covariance for c in core])
+        ).moment_matched()  # a wrong-place floor would make every fix +-100s of m
     return Measurement(
         fix.timestamp,
         np.array([fix.position.x, fix.position.y]),

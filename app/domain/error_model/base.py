@@ -113,6 +113,8 @@ class Uncertainty:
         None (Gaussian: ``bounds`` are the radii)
     persistent_fraction : share of the covariance that persists from fix to fix
         (``persistence``); a filter carries that part instead of averaging it away
+    floor_weight : > 0 when the mixture's last component is the map's wrong-place floor
+        (``mixture_fit.with_floor``); ``covariance`` leaves it out
     """
 
     kind: str
@@ -130,6 +132,7 @@ class Uncertainty:
     prob_within: float | None = None
     radial_bounds: FloatArray | None = None
     persistent_fraction: float = 0.0
+    floor_weight: float = 0.0
 
     @property
     def insufficient(self) -> bool:

@@ -325,6 +325,7 @@ class GmmErrorModel(ErrorModel):
             radius=radius,
             prob_within=prob,
             radial_bounds=np.interp(self.levels[pos], cell.norm_probs, cell.norm_quantiles),
+            floor_weight=cell.floor_weight,
         )
 
     def to_dict(self) -> dict[str, Any]:
