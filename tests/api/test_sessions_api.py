@@ -227,6 +227,14 @@ def test_a_frame_carries_the_persistent_share_of_the_model_its_filter_uses() -> 
     assert (
         frame_measurement(located, "spf", "gmm", 1.0).persistent_fraction == m.persistent_fraction
     )
+    # an SPF fed the GMM takes its moments without the wrong-place floor
+    assert m.floor_weight > 0.0
+    spf_gmm = frame_measurement(located, "spf", "gmm", 1.0)
+    np.testing.assert_allclose(spf_gmm.error.cov, m.core_mixture().moment_matched().cov)
+    floor_part = m.floor_weight * np.trace(m.mixture.covs[-1])  # what the floor would add
+    assert floor_part > 1.0
+    full = np.trace(m.mixture.moment_matched().cov)
+    assert np.trace(spf_gmm.error.cov) == pytest.approx(full - floor_part, rel=0.05)
 
 
 def _bare_fix(t: float, x: float, y: float) -> dict:

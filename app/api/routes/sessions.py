@@ -110,8 +110,11 @@ def frame_measurement(
         return replace(m, error_mixture=None)
     if m.error_mixture is None:
         return m
-    error = m.error if record_filter == "gsf" else m.error_mixture.moment_matched()
-    return replace(m, error=error)
+    if record_filter == "gsf":
+        return m
+    # an SPF takes the mixture's moments, without the wrong-place floor (+-100s of m)
+    core = located.gmm.core_mixture() if located.gmm is not None else m.error_mixture
+    return replace(m, error=core.moment_matched())
 
 
 def process_frame(

@@ -143,6 +143,15 @@ class Uncertainty:
         """The zero-mean Gaussian N(0, covariance) for an SPF update."""
         return Gaussian(np.zeros(2), self.covariance)
 
+    def core_mixture(self) -> GaussianMixture:
+        """``mixture`` without the wrong-place floor (renormalized), for summaries that
+        would otherwise take its hundreds of metres into every fix."""
+        m = self.mixture
+        if self.floor_weight <= 0.0 or m.n_components < 2:
+            return m
+        w = m.weights[:-1]
+        return GaussianMixture(w / w.sum(), m.means[:-1], m.covs[:-1])
+
     def to_measurement(self, timestamp: float, position: FloatArray, **source: Any) -> Measurement:
         """The filter's measurement: ``error`` = N(0, covariance), ``error_mixture`` = mixture.
 
