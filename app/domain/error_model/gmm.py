@@ -111,6 +111,8 @@ class GmmBinModel:
         object.__setattr__(self, "floor_weight", float(self.floor_weight))
         if not 0.0 <= self.floor_weight < 1.0:
             raise ValueError(f"floor_weight must lie in [0, 1), got {self.floor_weight}")
+        if self.floor_weight > 0.0 and self.mixture.n_components < 2:
+            raise ValueError("a cell with a wrong-place floor needs another component")
         object.__setattr__(self, "second_moment", mixture_second_moment(self.core()))
         n_lv = np.asarray(self.log_thresholds_raw).shape[0]
         for name in (

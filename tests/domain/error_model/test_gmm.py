@@ -179,6 +179,9 @@ def test_a_clean_cell_gets_the_floor_and_keeps_its_covariance(rng: np.random.Gen
     np.testing.assert_array_equal(back.second_moment, floored.second_moment)
     old = {k: v for k, v in plain.to_dict().items() if k != "floor_weight"}
     assert GmmBinModel.from_dict(old).floor_weight == 0.0  # files from before
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="floor_weight"):
+            GmmBinModel.from_dict({**floored.to_dict(), "floor_weight": bad})
 
 
 def test_a_cell_with_its_own_wrong_places_gets_no_second_floor(rng: np.random.Generator) -> None:
