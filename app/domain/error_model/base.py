@@ -144,13 +144,9 @@ class Uncertainty:
         return Gaussian(np.zeros(2), self.covariance)
 
     def core_mixture(self) -> GaussianMixture:
-        """``mixture`` without the wrong-place floor (renormalized), for summaries that
-        would otherwise take its hundreds of metres into every fix."""
-        m = self.mixture
-        if self.floor_weight <= 0.0 or m.n_components < 2:
-            return m
-        w = m.weights[:-1]
-        return GaussianMixture(w / w.sum(), m.means[:-1], m.covs[:-1])
+        """``mixture`` without the wrong-place floor (:func:`without_floor`), for
+        summaries that would otherwise take its hundreds of metres into every fix."""
+        return without_floor(self.mixture, self.floor_weight)
 
     def to_measurement(self, timestamp: float, position: FloatArray, **source: Any) -> Measurement:
         """The filter's measurement: ``error`` = N(0, covariance), ``error_mixture`` = mixture.
@@ -299,6 +295,15 @@ def check_levels(levels: npt.ArrayLike) -> FloatArray:
 
 
 # ---------------------------------------------------------------- file format helpers
+
+
+def without_floor(mixture: GaussianMixture, floor_weight: float) -> GaussianMixture:
+    """``mixture`` without its last component when ``floor_weight`` > 0 (the map's
+    wrong-place floor, ``mixture_fit.with_floor``), the rest renormalized."""
+    if floor_weight <= 0.0 or mixture.n_components < 2:
+        return mixture
+    w = mixture.weights[:-1]
+    return GaussianMixture(w / w.sum(), mixture.means[:-1], mixture.covs[:-1])
 
 
 def format_header(kind: str) -> dict[str, Any]:

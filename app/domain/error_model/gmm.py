@@ -52,6 +52,7 @@ from app.domain.error_model.base import (
     reading,
     select_group,
     status_codes,
+    without_floor,
 )
 from app.domain.error_model.binning import NkpmBinning
 from app.domain.error_model.bounds import INSUFFICIENT, OK
@@ -67,7 +68,6 @@ from app.domain.error_model.mixture_fit import (
     WrongPlaceFloor,
     fit_mixture,
     fit_points,
-    fixed_point_weights,
     mixture_second_moment,
     with_floor,
 )
@@ -130,11 +130,7 @@ class GmmBinModel:
         not a wrong place. Its second moment is the cell's covariance (the SPF's R and
         the share a filter carries as persistent), so a floor of weight 1e-5 and a
         spread of hundreds of metres does not widen every fix."""
-        m = self.mixture
-        if self.floor_weight == 0.0:
-            return m
-        w = m.weights[:-1]
-        return GaussianMixture(fixed_point_weights(w / w.sum()), m.means[:-1], m.covs[:-1])
+        return without_floor(self.mixture, self.floor_weight)
 
     def thresholds(self, mode: str) -> FloatArray:
         return self.log_thresholds_conformal if mode == "conformal" else self.log_thresholds_raw
