@@ -235,21 +235,19 @@ def wrong_place_floors(
     spread = float(np.mean(norms[far] ** 2)) / 2.0 if far.any() else (10.0 * radius) ** 2
     n = np.bincount(bins, minlength=n_bins).astype(float)
     k = np.bincount(bins[far], minlength=n_bins).astype(float)
-    rate = _non_increasing((k + 0.5) / (n + 1.0), n + 1.0)
+    rate = _raised_non_increasing((k + 0.5) / (n + 1.0))
     cov = max(spread, floor) * np.eye(2)
     return [WrongPlaceFloor(float(r), cov) for r in rate]
 
 
-def _non_increasing(values: FloatArray, weights: FloatArray) -> FloatArray:
-    """Weighted least-squares non-increasing fit (pool adjacent violators)."""
-    blocks: list[list[float]] = []  # [value, weight, count]
-    for v, w in zip(values.tolist(), weights.tolist(), strict=True):
-        blocks.append([v, w, 1])
-        while len(blocks) > 1 and blocks[-2][0] < blocks[-1][0]:
-            v2, w2, c2 = blocks.pop()
-            v1, w1, c1 = blocks[-1]
-            blocks[-1] = [(v1 * w1 + v2 * w2) / (w1 + w2), w1 + w2, c1 + c2]
-    return np.asarray([v for v, _, c in blocks for _ in range(int(c))], dtype=np.float64)
+def _raised_non_increasing(values: FloatArray) -> FloatArray:
+    """Non-increasing in the bin index by raising only: ``v_i <- max_{j >= i} v_j``.
+
+    The same rule as the bounds (``bounds.enforce_monotone_bounds``): a bin's rate is
+    never lowered toward its neighbours, as pooling adjacent violators would do, so a
+    bin whose own records saw wrong places keeps at least their rate.
+    """
+    return np.maximum.accumulate(np.asarray(values, dtype=np.float64)[::-1])[::-1]
 
 
 def with_floor(

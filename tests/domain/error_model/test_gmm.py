@@ -147,9 +147,10 @@ def test_wrong_place_floors_are_jeffreys_rates_non_increasing_in_n_kpm() -> None
     floors = wrong_place_floors(err, bins, 4, floor=0.25)
     rates = [f.rate for f in floors]
     assert rates[0] == pytest.approx(4.5 / 101)
-    # bins 1..3 raw (1.5, 0.5, 1.5) / 101 violate the order: pooled to one level
+    # bins 1..3 raw (1.5, 0.5, 1.5) / 101 violate the order: bin 2 is raised to bin 3's
+    # rate (never lowered: bin 3's own wrong place keeps its weight, as bounds do)
     assert rates[1] == pytest.approx(1.5 / 101)
-    assert rates[2] == pytest.approx(rates[3]) == pytest.approx(1.0 / 101)
+    assert rates[2] == pytest.approx(rates[3]) == pytest.approx(1.5 / 101)
     np.testing.assert_allclose(floors[0].cov, np.eye(2) * 300.0**2 / 2)  # isotropic
     clean = wrong_place_floors(err[10:100], bins[:90] * 0, 1, floor=0.25)[0]
     assert clean.rate == pytest.approx(0.5 / 91)  # none seen: still not zero
