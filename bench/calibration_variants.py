@@ -17,6 +17,9 @@ Variants (``--variants``, default all):
 - ``no-groups``: per traversal, n_kpm bins only (the paper's model)
 - ``one-model``: a single model for every traversal (all records pooled), pair-kind
   groups; ``one-model-no-groups``: pooled and n_kpm only
+- ``raw-hdr``: the default fit, GMM regions taken as the mixture's own highest-density
+  regions instead of the conformal ones (what a filter consuming the mixture as a
+  distribution relies on; the Gaussian column is the default's)
 
 Everything comes from the bundle's cached pair runs (``credloc build-error-models`` or
 ``evaluate calibration`` made them); nothing is matched again.
@@ -52,6 +55,15 @@ def one_model(records: ErrorRecords, config: ErrorModelConfig, database: Sequenc
     return dict.fromkeys(database, model)
 
 
+def raw_hdr(records: ErrorRecords, config: ErrorModelConfig, database: Sequence[str]) -> Models:
+    """The default fit with the GMM's raw (model-probability) HDR thresholds."""
+    models = fit_models(records, config, database)
+    return {
+        t: m if m.gmm is None else replace(m, gmm=m.gmm.with_hdr_mode("raw"))
+        for t, m in models.items()
+    }
+
+
 def variant(name: str) -> tuple[ErrorModelConfig, Fitter]:
     base = ErrorModelConfig()
     if name == "default":
@@ -64,6 +76,8 @@ def variant(name: str) -> tuple[ErrorModelConfig, Fitter]:
         return base, one_model
     if name == "one-model-no-groups":
         return replace(base, grouping=None), one_model
+    if name == "raw-hdr":
+        return base, raw_hdr
     raise SystemExit(f"unknown variant {name!r}")
 
 
@@ -74,7 +88,8 @@ def main() -> None:
     ap.add_argument("bundle", type=Path)
     ap.add_argument("--queries", default="", help="held-out query traversals, comma-separated")
     ap.add_argument(
-        "--variants", default="default,kappa=50,kappa=200,no-groups,one-model,one-model-no-groups"
+        "--variants",
+        default="default,kappa=50,kappa=200,no-groups,one-model,one-model-no-groups,raw-hdr",
     )
     args = ap.parse_args()
     bundle = open_bundle(args.bundle, require=("features", "index"))
