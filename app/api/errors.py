@@ -19,6 +19,14 @@ from app.storage.bundle import BundleError
 log = logging.getLogger("credloc.api")
 # routes whose body is a multipart upload: anything else sent there is 415, not 422
 MULTIPART_PATHS = re.compile(r"/v1/localize|/v1/sessions/[^/]+/frames")
+# routes whose body is JSON: a body sent as another type is 415, not "not an object"
+JSON_PATHS = re.compile(r"/v1/sessions|/v1/sessions/[^/]+/fixes")
+
+
+def _is_json(content_type: str) -> bool:
+    main = content_type.split(";")[0].strip().lower()
+    return main == "application/json" or main.endswith("+json")
+
 
 STATUS_BY_ERROR: list[tuple[type[Exception], int]] = [
     (de.DecompressionBomb, 422),
@@ -75,6 +83,13 @@ def install_error_handlers(app: FastAPI) -> None:
         ):
             return JSONResponse(
                 error_body("unsupported_media_type", "send the image as multipart/form-data in the field 'image'",
+                           {"content_type": ctype or None}),
+                415,
+            )  # fmt: skip
+        body_errors = any(tuple(e.get("loc", ())) == ("body",) for e in exc.errors())
+        if JSON_PATHS.fullmatch(request.url.path) and body_errors and not _is_json(ctype):
+            return JSONResponse(
+                error_body("unsupported_media_type", "send the body as JSON with content-type application/json",
                            {"content_type": ctype or None}),
                 415,
             )  # fmt: skip

@@ -3,18 +3,48 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 CONFIDENCE_DEFAULT = (0.68, 0.95, 0.997)
 
+# Bounds on client numbers. Finite but absurd values (a position of 1e308 m, a speed of
+# 1e50 m/s) overflow the filter: without these, such a fix is answered with a 500, or
+# accepted and the next good fix of that session fails.
+MAX_COORD_M = 1e7  # map-frame positions and mixture means (10 000 km)
+MAX_VARIANCE_M2 = MAX_COORD_M**2  # covariance entries (a spread of 10 000 km)
+MAX_TIMESTAMP_S = 1e10  # seconds (Unix time until 2286); milliseconds are refused
+MAX_SPEED = 1e3  # m/s
+MAX_YAW_RATE = 100.0  # rad/s
+MAX_ODOMETRY_STD = 1e6  # speed_std (m/s) and yaw_rate_std (rad/s)
+
+Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M, allow_inf_nan=False)]
+
+
+def _seconds(t: float) -> float:
+    if abs(t) > MAX_TIMESTAMP_S:
+        raise ValueError(
+            f"timestamp must be in seconds, at most {MAX_TIMESTAMP_S:g} in size; got {t:g} "
+            "(milliseconds?)"
+        )
+    return t
+
+
+Timestamp = Annotated[
+    float, Field(allow_inf_nan=False, description="seconds"), AfterValidator(_seconds)
+]
+
 
 def _check_cov(c: list[list[float]]) -> list[list[float]]:
-    a = np.asarray(c, dtype=float)
-    if a.shape != (2, 2) or not np.all(np.isfinite(a)):
+    if len(c) != 2 or any(len(row) != 2 for row in c):
         raise ValueError("covariance must be a finite 2x2 matrix")
+    a = np.asarray(c, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise ValueError("covariance must be a finite 2x2 matrix")
+    if np.abs(a).max() > MAX_VARIANCE_M2:
+        raise ValueError(f"covariance entries must be at most {MAX_VARIANCE_M2:g} m^2 in size")
     if not np.allclose(a, a.T, atol=1e-9 * max(1.0, float(np.abs(a).max()))):
         raise ValueError("covariance must be symmetric")
     if np.linalg.eigvalsh(a).min() <= 0:
@@ -23,13 +53,17 @@ def _check_cov(c: list[list[float]]) -> list[list[float]]:
 
 
 class XY(BaseModel):
-    x: float = Field(allow_inf_nan=False)
-    y: float = Field(allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid")
+    x: Coordinate
+    y: Coordinate
 
 
 class MixtureComponent(BaseModel):
-    weight: float = Field(gt=0.0, le=1.0)
-    mean: list[float] = Field(min_length=2, max_length=2, description="error mean (m), map frame")
+    model_config = ConfigDict(extra="forbid")
+    weight: float = Field(gt=0.0, le=1.0, allow_inf_nan=False)
+    mean: list[Coordinate] = Field(
+        min_length=2, max_length=2, description="error mean (m), map frame"
+    )
     covariance: list[list[float]]
     wrong_place: bool = Field(
         False,
@@ -41,16 +75,21 @@ class MixtureComponent(BaseModel):
 
 
 class OdometryIn(BaseModel):
-    speed: float | None = Field(None, allow_inf_nan=False, description="m/s")
-    speed_std: float = Field(0.5, gt=0)
-    yaw_rate: float | None = Field(None, allow_inf_nan=False, description="rad/s")
-    yaw_rate_std: float = Field(0.05, gt=0)
+    model_config = ConfigDict(extra="forbid")
+    speed: float | None = Field(
+        None, ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False, description="m/s"
+    )
+    speed_std: float = Field(0.5, gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)
+    yaw_rate: float | None = Field(
+        None, ge=-MAX_YAW_RATE, le=MAX_YAW_RATE, allow_inf_nan=False, description="rad/s"
+    )
+    yaw_rate_std: float = Field(0.05, gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)
 
 
 class SessionOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     preset: Literal["car", "pedestrian"] = "car"
-    chi2_level: float | None = Field(None, gt=0.0, lt=1.0)
+    chi2_level: float | None = Field(None, gt=0.0, lt=1.0, allow_inf_nan=False)
     reject_outliers: bool | None = None
     restart_after: int | None = Field(
         None,
@@ -77,6 +116,12 @@ class SessionCreate(BaseModel):
     filter: Literal["spf", "gsf"] = "spf"
     options: SessionOptions = SessionOptions()
 
+    @model_validator(mode="after")
+    def _options_fit_the_filter(self) -> SessionCreate:
+        if self.filter == "spf" and self.options.gsf_components is not None:
+            raise ValueError("options.gsf_components applies to filter 'gsf' only")
+        return self
+
 
 class FixIn(BaseModel):
     """A fix computed elsewhere: position plus its error covariance and/or mixture."""
@@ -94,7 +139,7 @@ class FixIn(BaseModel):
             ]
         },
     )
-    timestamp: float = Field(allow_inf_nan=False, description="seconds")
+    timestamp: Timestamp
     position: XY
     covariance: list[list[float]] | None = None
     gmm: list[MixtureComponent] | None = Field(None, max_length=16)
@@ -106,6 +151,7 @@ class FixIn(BaseModel):
         0.0,
         ge=0.0,
         lt=1.0,
+        allow_inf_nan=False,
         description="share of the error covariance that persists from fix to fix (the filter "
         "carries it beside the state instead of averaging it away); 0: independent fixes",
     )
@@ -118,6 +164,11 @@ class FixIn(BaseModel):
             raise ValueError("a fix needs a covariance or a gmm")
         if self.gmm and not math.isclose(sum(c.weight for c in self.gmm), 1.0, abs_tol=1e-6):
             raise ValueError("gmm weights must sum to 1")
+        if self.gmm and all(c.wrong_place for c in self.gmm):
+            raise ValueError(
+                "gmm needs a component with wrong_place false: the wrong-place floor "
+                "alone is not a fix's error"
+            )
         return self
 
 

@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+import math
+from typing import TYPE_CHECKING, Any
+
 from fastapi import UploadFile
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.errors import ApiError, error_body
+from app.domain.errors import CredlocError
+from app.domain.imageio import read_header
+
+if TYPE_CHECKING:
+    from app.services.locate import Located, LocateService
+
+# the smallest image the pipeline can take: the condition classifier's statistics need
+# at least 2 px across after it shrinks the long side to 160 px (so a long thin strip
+# fails like a tiny image); these leave a margin and refuse nothing a camera produces
+MIN_IMAGE_SIDE = 16
+MAX_IMAGE_ASPECT = 50.0
 
 
 class BodyLimitMiddleware:
@@ -96,14 +110,45 @@ def parse_levels(text: str | None, default: tuple[float, ...]) -> tuple[float, .
         raise ApiError(
             422, "invalid_parameters", f"levels must be comma-separated numbers, got {text!r}"
         ) from exc
-    if not levels or any(not 0.0 < c < 1.0 for c in levels):
+    if not levels or any(not 0.0 < c < 1.0 for c in levels):  # NaN fails this too
         raise ApiError(
             422,
             "invalid_parameters",
-            "every confidence level must lie in (0, 1)",
-            {"levels": list(levels)},
+            f"every confidence level must lie in (0, 1), got {text!r}",
+            # JSON has no NaN or infinity: name those as text
+            {"levels": [c if math.isfinite(c) else str(c) for c in levels]},
         )
     return levels
+
+
+def check_image_shape(data: bytes, service: LocateService) -> None:
+    """422 ``image_too_small`` for an image too small or too thin to localize.
+
+    Only the header is read. Header problems (undecodable, too large, bombs) are left
+    to the decoder, which reports them with their own codes.
+    """
+    try:
+        header = read_header(data, service.limits)
+    except CredlocError:  # the decoder raises these again, in the documented order
+        return
+    short, long = sorted((header.width, header.height))
+    if short < MIN_IMAGE_SIDE or long > MAX_IMAGE_ASPECT * short:
+        raise ApiError(
+            422,
+            "image_too_small",
+            f"image is {header.width}x{header.height}; it needs at least {MIN_IMAGE_SIDE} px "
+            f"per side and a long side at most {MAX_IMAGE_ASPECT:g} times the short one",
+            {"width": header.width, "height": header.height, "min_side": MIN_IMAGE_SIDE,
+             "max_aspect": MAX_IMAGE_ASPECT},
+        )  # fmt: skip
+
+
+def locate_checked(service: LocateService, data: bytes, *args: Any) -> Located:
+    """``service.locate(data, *args)`` after the image-shape check (which comes after
+    the 503 for missing error models, as the other image checks do)."""
+    if service.models is not None:
+        check_image_shape(data, service)
+    return service.locate(data, *args)
 
 
 def require_multipart(content_type: str | None) -> None:

@@ -91,7 +91,12 @@ def read_header(data: bytes, limits: ImageLimits | None = None) -> ImageHeader:
                 header = ImageHeader(int(im.width), int(im.height), str(im.format), str(im.mode))
     except Image.DecompressionBombError as exc:
         raise DecompressionBomb(f"image declares too many pixels ({exc})") from exc
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+    except UnidentifiedImageError as exc:  # its text names PIL's in-memory buffer object
+        raise ImageDecodeError(
+            f"not a decodable image: no known image format in the first {min(len(data), 16)} "
+            f"bytes ({data[:16]!r})"
+        ) from exc
+    except (OSError, ValueError, SyntaxError) as exc:
         raise ImageDecodeError(f"not a decodable image ({exc})") from exc
     _check_header(header, len(data), limits)
     return header

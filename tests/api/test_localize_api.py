@@ -109,8 +109,11 @@ def _error(r, status: int, code: str) -> None:
         (b"definitely not an image", "image/jpeg", 422, "image_decode_error"),
         (png_declaring(100_000, 100_000), "image/png", 422, "decompression_bomb"),
         (b"GIF89a....", "image/gif", 415, "unsupported_media_type"),
+        # too small or too thin to localize (these were a 500 inside the pipeline)
+        (encode(np.zeros((1, 1), np.uint8)), "image/png", 422, "image_too_small"),
+        (encode(np.zeros((8, 1000, 3), np.uint8)), "image/png", 422, "image_too_small"),
     ],
-    ids=["zero-bytes", "undecodable", "bomb", "content-type"],
+    ids=["zero-bytes", "undecodable", "bomb", "content-type", "one-pixel", "thin-strip"],
 )
 def test_bad_images(client: TestClient, data: bytes, ctype: str, status: int, code: str) -> None:
     _error(client.post("/v1/localize", files={"image": ("x", data, ctype)}), status, code)
@@ -157,8 +160,22 @@ def test_not_multipart(client: TestClient) -> None:
         ({"model": "svm"}, "model"),
         ({"radius": "-2"}, "radius"),
         ({"levels": "0.33"}, "grid"),
+        # non-finite numbers: a NaN level was a 500 (its error detail was not JSON), an
+        # infinite radius a 200 echoing radius_m null, a NaN heading a silent no_fix
+        ({"levels": "0.68,nan"}, "(0, 1)"),
+        ({"radius": "inf"}, "finite"),
+        ({"heading": "nan"}, "finite"),
     ],
-    ids=["level-range", "level-text", "model", "radius", "off-grid-level"],
+    ids=[
+        "level-range",
+        "level-text",
+        "model",
+        "radius",
+        "off-grid-level",
+        "level-nan",
+        "radius-inf",
+        "heading-nan",
+    ],
 )
 def test_invalid_parameters(
     client: TestClient, gardens_point_map: Path, data: dict, where: str

@@ -170,9 +170,11 @@ def test_unknown_session_is_404(client: TestClient, method: str, path: str, payl
         {"vehicle_id": "v", "options": {"preset": "boat"}},
         {"vehicle_id": "v", "options": {"restart_after": -1}},
         {"vehicle_id": "v", "options": {"restart_after": 2.5}},
+        {"vehicle_id": "v", "filter": "spf", "options": {"gsf_components": 3}},
     ],
-    ids=["empty-vehicle", "filter", "preset", "restart-negative", "restart-fraction"],
-)
+    ids=["empty-vehicle", "filter", "preset", "restart-negative", "restart-fraction",
+         "gsf-option-on-spf"],
+)  # fmt: skip
 def test_invalid_session_create_is_422(client: TestClient, payload: dict) -> None:
     r = client.post("/v1/sessions", json=payload)
     assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_parameters"
@@ -290,3 +292,103 @@ def test_a_fix_with_a_heading_ends_the_wait(client: TestClient) -> None:
     assert body["posterior"]["mean"]["heading"] == pytest.approx(2.0)
     body = client.post(f"/v1/sessions/{sid}/fixes", json=_fix(2.0, 0.0)).json()
     assert body["heading_known"] is True and body["update"] is not None
+
+
+_I = [[1.0, 0.0], [0.0, 1.0]]
+
+
+@pytest.mark.parametrize(
+    "payload, where",
+    [
+        ({**_fix(11.0, 0.0), "covariance": None,
+          "gmm": [{"weight": 1.0, "mean": ["nan", 0.0], "covariance": _I}]}, "finite"),
+        ({**_fix(11.0, 0.0), "covariance": None,
+          "gmm": [{"weight": 1.0, "mean": [1e308, 0.0], "covariance": _I}]}, "mean"),
+        ({**_fix(11.0, 0.0), "position": {"x": 1e308, "y": 0.0}}, "position"),
+        (_fix(11.0, 0.0, covariance=[[1e308, 0.0], [0.0, 1e308]]), "covariance"),
+        (_fix(11.0, 0.0, odometry={"speed": 1e308}), "speed"),
+        (_fix(11.0, 0.0, odometry={"yaw_rate": 1e308}), "yaw_rate"),
+        (_fix(11.0, 0.0, odometry={"speed": 1.0, "speed_std": "inf"}), "finite"),
+        (_fix(1.7e12, 0.0), "milliseconds"),  # a client sending ms is told so
+        ({**_fix(11.0, 0.0), "covariance": None,
+          "gmm": [{"weight": 1.0, "mean": [0.0, 0.0], "covariance": _I, "wrong_place": True}]},
+         "wrong_place"),
+        ({**_fix(11.0, 0.0), "position": {"x": 0.0, "y": 0.0, "z": 3.0}}, "z"),
+        (_fix(11.0, 0.0, odometry={"speed": 1.0, "sped_std": 0.1}), "sped_std"),
+        (_fix(11.0, 0.0, covariance=[[1.0, 0.0], [0.0]]), "2x2"),
+    ],
+    ids=["gmm-mean-nan", "gmm-mean-huge", "position-huge", "covariance-huge", "speed-huge",
+         "yaw-rate-huge", "speed-std-inf", "timestamp-far-future", "only-wrong-place",
+         "position-unknown-field", "odometry-unknown-field", "ragged-covariance"],
+)  # fmt: skip
+@pytest.mark.parametrize("filter_kind", ["spf", "gsf"])
+def test_an_absurd_fix_is_422_and_the_session_keeps_working(
+    client: TestClient, filter_kind: str, payload: dict, where: str
+) -> None:
+    """Finite-but-absurd or non-finite numbers were a 500, or were fused and broke the
+    session's next good fix; unknown nested fields were ignored."""
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v", "filter": filter_kind}).json()["id"]
+    assert client.post(f"/v1/sessions/{sid}/fixes", json=_fix(10.0, 0.0)).status_code == 200
+    before = client.get(f"/v1/sessions/{sid}").json()
+    r = client.post(f"/v1/sessions/{sid}/fixes", json=payload)
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "invalid_parameters" and where in str(err["detail"])
+    assert client.get(f"/v1/sessions/{sid}").json() == before
+    after = client.post(f"/v1/sessions/{sid}/fixes", json=_fix(11.0, 5.0))
+    assert after.status_code == 200 and after.json()["revision"] == 2
+
+
+@pytest.mark.parametrize("path", ["/v1/sessions", "/v1/sessions/{sid}/fixes"])
+def test_a_json_body_sent_as_another_type_is_415(client: TestClient, path: str) -> None:
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+    body = b'{"vehicle_id": "v", "timestamp": 0.0}'
+    r = client.post(path.format(sid=sid), content=body, headers={"content-type": "text/plain"})
+    assert r.status_code == 415, r.text
+    err = r.json()["error"]
+    assert err["code"] == "unsupported_media_type" and "application/json" in err["message"]
+    assert err["detail"] == {"content_type": "text/plain"}
+
+
+def test_a_non_finite_session_option_is_named_as_such(client: TestClient) -> None:
+    # was "Input should be less than 1" for a NaN chi2_level
+    r = client.post("/v1/sessions", json={"vehicle_id": "v", "options": {"chi2_level": "nan"}})
+    assert r.status_code == 422
+    detail = r.json()["error"]["detail"]
+    assert detail[0]["loc"] == ["body", "options", "chi2_level"] and "finite" in detail[0]["msg"]
+
+
+def _map_image(gp: Path, i: int) -> bytes:
+    return (gp / "traversals" / "day_left" / "images" / f"Image{i:03d}.jpg").read_bytes()
+
+
+@pytest.mark.parametrize(
+    "image, data, status, where",
+    [
+        (None, {"timestamp": "11", "speed": "1", "speed_std": "inf"}, 422, "speed_std"),
+        (None, {"timestamp": "11", "speed": "1e308"}, 422, "speed"),
+        (None, {"timestamp": "1e15"}, 422, "timestamp"),
+        ("one-pixel", {"timestamp": "11"}, 422, "image_too_small"),
+    ],
+    ids=["speed-std-inf", "speed-huge", "timestamp-far-future", "one-pixel-image"],
+)
+def test_a_bad_frame_is_4xx_and_the_session_keeps_working(
+    client: TestClient, gardens_point_map: Path, image, data: dict, status: int, where: str
+) -> None:
+    """These were a 500 (or, for a huge speed, fused into a state that broke the session)."""
+    from tests.helpers import encode
+
+    sid = client.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+    good = {"image": ("f.jpg", _map_image(gardens_point_map, 40), "image/jpeg")}
+    assert client.post(f"/v1/sessions/{sid}/frames", files=good, data={"timestamp": "10"}).status_code == 200  # fmt: skip
+    before = client.get(f"/v1/sessions/{sid}").json()
+    files = good
+    if image == "one-pixel":
+        files = {"image": ("f.png", encode(np.zeros((1, 1), np.uint8)), "image/png")}
+    r = client.post(f"/v1/sessions/{sid}/frames", files=files, data=data)
+    assert r.status_code == status, r.text
+    assert where in str(r.json()["error"])
+    assert client.get(f"/v1/sessions/{sid}").json() == before
+    nxt = {"image": ("f.jpg", _map_image(gardens_point_map, 41), "image/jpeg")}
+    after = client.post(f"/v1/sessions/{sid}/frames", files=nxt, data={"timestamp": "11"})
+    assert after.status_code == 200 and after.json()["revision"] == 2

@@ -103,6 +103,44 @@ def test_stream_answers_every_malformed_frame_once_and_in_order(gardens_point_ma
         assert "header" in replies[4]["error"]["message"]
 
 
+def test_a_header_of_the_wrong_shape_is_answered_and_the_stream_goes_on(
+    gardens_point_map: Path,
+) -> None:
+    """A null/list timestamp or a non-object odometry used to raise TypeError in the
+    receive loop and drop the connection; absurd values were fused into the session."""
+    import numpy as np
+
+    from tests.helpers import encode
+
+    frames = _frames(gardens_point_map, "day_left", 1)
+    with TestClient(create_app(Settings(map_dir=gardens_point_map))) as c:
+        sid = c.post("/v1/sessions", json={"vehicle_id": "v"}).json()["id"]
+        bad = [
+            ({"timestamp": None}, "timestamp"),
+            ({"timestamp": [1.0]}, "timestamp"),
+            ({"timestamp": 1.0, "odometry": 5}, "odometry"),
+            ({"timestamp": 1.0, "odometry": {"speed": 1e308}}, "odometry.speed"),
+            ({"timestamp": 1e308}, "timestamp"),
+        ]
+        with c.websocket_connect(f"/v1/sessions/{sid}/stream") as ws:
+            for head, where in bad:
+                ws.send_text(json.dumps(head))
+                ws.send_bytes(frames[0][1])
+                reply = ws.receive_json()
+                assert reply["type"] == "error", reply
+                assert reply["error"]["code"] == "invalid_frame"
+                assert where in reply["error"]["message"]
+            ws.send_text(json.dumps({"timestamp": 1.0}))
+            ws.send_bytes(encode(np.zeros((1, 1), np.uint8)))  # was invalid_frame + numpy text
+            assert ws.receive_json()["error"]["code"] == "image_too_small"
+            ws.send_text(json.dumps({"timestamp": 1.0}))
+            ws.send_bytes(frames[0][1])
+            last = ws.receive_json()
+        assert last["type"] == "posterior" and last["seq"] == len(bad) + 2
+        assert last["revision"] == 1  # nothing before it was written
+        assert c.get(f"/v1/sessions/{sid}").json()["last_timestamp"] == 1.0
+
+
 def test_stream_unknown_session(gardens_point_map: Path) -> None:
     with TestClient(create_app(Settings(map_dir=gardens_point_map))) as c:
         with c.websocket_connect("/v1/sessions/nope/stream") as ws:

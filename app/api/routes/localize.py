@@ -8,7 +8,7 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SettingsDep
-from app.api.uploads import parse_levels, read_image, require_multipart
+from app.api.uploads import locate_checked, parse_levels, read_image, require_multipart
 from app.domain.geo import enu_to_geodetic
 from app.services.locate import DEFAULT_LEVELS, located_to_dict
 
@@ -40,10 +40,12 @@ async def localize(
     ] = None,
     model: Annotated[Literal["gaussian", "gmm", "both"], Form()] = "both",
     radius: Annotated[
-        float | None, Form(gt=0, description="also report P(error <= radius)")
+        float | None,
+        Form(gt=0, allow_inf_nan=False, description="also report P(error <= radius)"),
     ] = None,
     heading: Annotated[
-        float | None, Form(description="heading hint (rad): ignore map images facing away")
+        float | None,
+        Form(allow_inf_nan=False, description="heading hint (rad): ignore map images facing away"),
     ] = None,
 ) -> dict[str, Any]:
     """Localize one image: position, matched image, n_kpm and its bin, covariance, bounds, mixture."""
@@ -51,7 +53,7 @@ async def localize(
     data = await read_image(image, settings.limits.content_types)
     lv = parse_levels(levels, DEFAULT_LEVELS)
     runtime.maybe_follow_current()
-    located = await run_in_threadpool(runtime.locate.locate, data, lv, radius, heading)
+    located = await run_in_threadpool(locate_checked, runtime.locate, data, lv, radius, heading)
     request.app.state.metrics.observe_located(located)
     origin = runtime.bundle.manifest.geodetic_origin
     return shape_reply(located_to_dict(located, model), model, origin)

@@ -11,8 +11,17 @@ from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SessionsDep, SettingsDep
-from app.api.schemas import FixIn, OdometryIn, SessionCreate, SessionOut
-from app.api.uploads import read_image, require_multipart
+from app.api.schemas import (
+    MAX_ODOMETRY_STD,
+    MAX_SPEED,
+    MAX_TIMESTAMP_S,
+    MAX_YAW_RATE,
+    FixIn,
+    OdometryIn,
+    SessionCreate,
+    SessionOut,
+)
+from app.api.uploads import locate_checked, read_image, require_multipart
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
 from app.storage.sessions import SessionRecord
@@ -129,7 +138,7 @@ def process_frame(
     from app.services.locate import located_to_dict
 
     record = sessions.get(session_id)
-    located = runtime.locate.locate(data)
+    located = locate_checked(runtime.locate, data)
     fix = located_to_dict(located)
     m = frame_measurement(located, record.filter, record.options.get("model"), timestamp)
     heading = located.result.winner.pose.heading if located.result.winner else None
@@ -151,11 +160,21 @@ async def post_frame(
     runtime: RuntimeDep,
     settings: SettingsDep,
     image: Annotated[UploadFile, File(description="the camera frame")],
-    timestamp: Annotated[float, Form(allow_inf_nan=False, description="capture time (s)")],
-    speed: Annotated[float | None, Form(allow_inf_nan=False)] = None,
-    speed_std: Annotated[float, Form(gt=0)] = 0.5,
-    yaw_rate: Annotated[float | None, Form(allow_inf_nan=False)] = None,
-    yaw_rate_std: Annotated[float, Form(gt=0)] = 0.05,
+    timestamp: Annotated[
+        float,
+        Form(
+            ge=-MAX_TIMESTAMP_S,
+            le=MAX_TIMESTAMP_S,
+            allow_inf_nan=False,
+            description="capture time (s)",
+        ),
+    ],
+    speed: Annotated[float | None, Form(ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False)] = None,
+    speed_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.5,
+    yaw_rate: Annotated[
+        float | None, Form(ge=-MAX_YAW_RATE, le=MAX_YAW_RATE, allow_inf_nan=False)
+    ] = None,
+    yaw_rate_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.05,
 ) -> dict[str, Any]:
     """Localize a frame and fuse it into the session's filter; returns fix and posterior."""
     require_multipart(request.headers.get("content-type"))

@@ -21,12 +21,12 @@ import logging
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import ApiError, error_body
 from app.api.routes.sessions import odometry_of, process_frame
-from app.api.schemas import OdometryIn
+from app.api.schemas import OdometryIn, Timestamp
 from app.domain.errors import CredlocError
 
 router = APIRouter()
@@ -38,7 +38,13 @@ def _error_reply(seq: int, exc: Exception) -> dict[str, Any]:
         return {"type": "error", "seq": seq, **error_body(exc.code, exc.message, exc.detail)}
     if isinstance(exc, ApiError):
         return {"type": "error", "seq": seq, **error_body(exc.code, exc.message, exc.detail)}
-    if isinstance(exc, ValidationError | ValueError | KeyError):
+    if isinstance(exc, ValidationError):  # a header's fields, named as HTTP names them
+        errors = exc.errors(include_url=False)
+        detail = [{"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]} for e in errors]
+        what = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors)
+        return {"type": "error", "seq": seq,
+                **error_body("invalid_frame", f"bad frame header: {what}", detail)}  # fmt: skip
+    if isinstance(exc, ValueError | KeyError):
         return {"type": "error", "seq": seq, **error_body("invalid_frame", str(exc))}
     log.exception("frame %d failed", seq)
     return {
@@ -48,15 +54,22 @@ def _error_reply(seq: int, exc: Exception) -> dict[str, Any]:
     }
 
 
+class FrameHeader(BaseModel):
+    """A frame's text message; the same bounds as ``/frames`` and ``/fixes``."""
+
+    timestamp: Timestamp
+    odometry: OdometryIn | None = None
+
+
 def _header(text: str) -> tuple[float, Any]:
-    head = json.loads(text)
+    try:
+        head = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"the frame header is not JSON ({exc})") from exc
     if not isinstance(head, dict) or "timestamp" not in head:
         raise ValueError("a frame header is a JSON object with a 'timestamp'")
-    t = float(head["timestamp"])
-    if t != t or t in (float("inf"), float("-inf")):
-        raise ValueError("timestamp must be finite")
-    odo = OdometryIn(**head["odometry"]) if head.get("odometry") else None
-    return t, odometry_of(odo, t)
+    h = FrameHeader.model_validate(head)  # ValidationError (a ValueError) names the field
+    return h.timestamp, odometry_of(h.odometry, h.timestamp)
 
 
 @router.websocket("/v1/sessions/{session_id}/stream")

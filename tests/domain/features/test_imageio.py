@@ -69,6 +69,15 @@ def test_undecodable_bytes_raise_image_decode_error(data: bytes) -> None:
         decode_image(data)
 
 
+def test_unknown_bytes_are_named_not_the_buffer_object() -> None:
+    """PIL's message names its in-memory buffer (``<_io.BytesIO object at 0x...>``),
+    which tells a client nothing; the error shows the first bytes instead."""
+    with pytest.raises(ImageDecodeError) as info:
+        decode_image(b"definitely not an image")
+    assert "BytesIO" not in str(info.value)
+    assert "b'definitely not a'" in str(info.value)
+
+
 def test_truncated_jpeg_is_a_decode_error(scene: np.ndarray) -> None:
     data = encode(scene, ".jpg")
     with pytest.raises(ImageDecodeError):
