@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -22,10 +23,26 @@ def _csv_list(text: str) -> list[str]:
 
 
 def _origin(text: str) -> tuple[float, float, float]:
-    parts = [float(p) for p in text.split(",")]
-    if len(parts) not in (2, 3):
-        raise argparse.ArgumentTypeError("origin is LAT,LON[,ALT]")
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (2, 3) or not all(math.isfinite(p) for p in parts):
+        raise argparse.ArgumentTypeError(
+            f"origin is LAT,LON[,ALT] in degrees (and m), got {text!r}"
+        )
     return (parts[0], parts[1], parts[2] if len(parts) == 3 else 0.0)
+
+
+def _positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0 (nan, inf, 0 and negatives refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
 
 
 def _print_json(obj: Any) -> None:
@@ -168,6 +185,8 @@ def cmd_build_error_models(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.out and args.what != "retrieval":  # fail before the run, not after it
+        Path(args.out).mkdir(parents=True, exist_ok=True)
     if args.what == "retrieval":
         from app.services.eval_retrieval import evaluate_retrieval
 
@@ -199,10 +218,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from app.config import Settings
     from app.main import create_app
+    from app.storage.sessions import make_session_store
 
     settings = Settings()
     if settings.is_default_map:
         ensure_demo_map(settings.map_dir)
+    else:  # a clear error here, not uvicorn's traceback of a failed startup
+        from app.storage.bundle import open_bundle
+
+        open_bundle(settings.map_dir, require=("features", "index"))
+    make_session_store(settings.session_store, settings.sessions.ttl_seconds).close()
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=settings.log_level)
     return 0
 
@@ -285,8 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="write a simulated multi-traversal map bundle")
     s.add_argument("bundle")
     s.add_argument("--preset", default="demo")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--seed", type=_int_at_least(0), default=0)
+    s.add_argument("--workers", type=_int_at_least(1), default=2)
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=cmd_simulate)
 
@@ -297,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--origin", type=_origin, help="LAT,LON[,ALT] of the local frame (csv)")
     s.add_argument("--condition", help="condition label when the CSV has none (csv)")
     s.add_argument("--queries", type=_csv_list, help="traversals to mark as query-only (csv)")
-    s.add_argument("--nominal-speed", type=float, default=1.0, help="m/s for missing timestamps")
+    s.add_argument("--nominal-speed", type=_positive_float, default=1.0,
+                   help="m/s for missing timestamps")  # fmt: skip
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=cmd_import)
 
@@ -334,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("bundle")
     s.add_argument("--queries", type=_csv_list, required=True)
     s.add_argument("--mode", choices=["per-traversal", "pooled"], default="per-traversal")
-    s.add_argument("--top-n", type=int, default=3)
+    s.add_argument("--top-n", type=_int_at_least(1), default=3)
     s.add_argument(
         "--corrupt", choices=["blur", "saltpepper"], help="filters: corrupt ~5%% of frames"
     )
@@ -374,14 +400,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # one clear line for expected failures, trace with -v
         from app.domain.errors import CredlocError
         from app.storage.bundle import BundleError
+        from app.storage.error_models import ErrorModelStoreError
+        from app.storage.features import FeatureFileError
         from app.storage.importers import ImportErrorDetail
         from app.storage.tables import TableError
 
         expected = (
-            CredlocError | BundleError | ImportErrorDetail | TableError | ValueError | KeyError
-        )
+            CredlocError | BundleError | ImportErrorDetail | TableError | FeatureFileError
+            | ErrorModelStoreError | OSError | ValueError | KeyError
+        )  # fmt: skip
         if isinstance(exc, expected) and not args.verbose:
-            message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+            message: object = exc
+            if isinstance(exc, KeyError) and exc.args:
+                message = exc.args[0]
+            elif isinstance(exc, OSError) and exc.filename is not None:  # file and reason
+                message = f"{exc.filename}: {exc.strerror or exc}"
             print(f"credloc {args.command}: error: {message}", file=sys.stderr)
             return 2
         raise

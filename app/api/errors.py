@@ -15,6 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.domain import errors as de
 from app.domain.filters.config import FilterStateError
 from app.storage.bundle import BundleError
+from app.storage.sessions import SessionStoreUnavailable
 
 log = logging.getLogger("credloc.api")
 # routes whose body is a multipart upload: anything else sent there is 415, not 422
@@ -38,6 +39,7 @@ STATUS_BY_ERROR: list[tuple[type[Exception], int]] = [
     (de.InvalidInput, 422),
     (FilterStateError, 422),
     (de.ModelNotReady, 503),
+    (SessionStoreUnavailable, 503),
     (BundleError, 503),
 ]
 

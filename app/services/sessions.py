@@ -34,7 +34,7 @@ from app.domain.filters import (
 from app.domain.filters.credibility import belief_position, credible_area
 from app.domain.filters.start import Anchor, motion_between, unknown_motion
 from app.domain.types import Measurement
-from app.storage.sessions import SessionRecord, SessionStore
+from app.storage.sessions import SessionRecord, SessionStore, SessionStoreUnavailable
 
 CREDIBLE_LEVELS = (0.68, 0.95, 0.997)
 # Monte Carlo size for mixture credible areas in replies: ~1 ms, areas to a few percent
@@ -114,8 +114,12 @@ class SessionService:
     def delete(self, session_id: str) -> None:
         self.store.delete(session_id)
 
-    def count(self) -> int:
-        return self.store.count()
+    def count(self) -> int | None:
+        """Live sessions; None when the store does not answer (``/metrics`` stays up)."""
+        try:
+            return self.store.count()
+        except SessionStoreUnavailable:
+            return None
 
     def ping(self) -> bool:
         """The store answers (Redis reachable; always True in memory)."""

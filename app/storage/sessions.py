@@ -10,6 +10,10 @@ written, so a refused frame never corrupts a session.
 * :class:`RedisSessionStore`: shared by replicas; optimistic check-and-set
   (``WATCH`` / ``MULTI``) so two replicas updating one session never lose an update;
   the key's TTL is refreshed on every write. A restarted replica finds every session.
+  When Redis does not answer, every call raises :class:`SessionStoreUnavailable`
+  (HTTP 503) within ``timeout_s``; an update that fails so has not been applied, unless
+  the error's detail says its outcome is unknown (the connection broke during the commit
+  and Redis could not be asked afterwards).
 """
 
 from __future__ import annotations
@@ -21,9 +25,16 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
-from app.domain.errors import SessionConflict, UnknownSession
+from app.domain.errors import CredlocError, SessionConflict, UnknownSession
 
 SESSION_FORMAT_VERSION = 2  # 2: start_anchor (older replicas refuse, not crash)
+
+
+class SessionStoreUnavailable(CredlocError):
+    """The session store (Redis) does not answer: the request changed nothing (see
+    ``detail["outcome"]``) and may be retried once the store is back."""
+
+    code = "session_store_unavailable"
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,7 +158,14 @@ class MemorySessionStore:
 
 
 class RedisSessionStore:
-    """Redis-backed store; optimistic check-and-set makes updates safe across replicas."""
+    """Redis-backed store; optimistic check-and-set makes updates safe across replicas.
+
+    redis-py's own retries are off: re-sending a ``SET NX``, ``DEL`` or ``EXEC`` whose
+    first try landed before the connection broke would report a conflict, an unknown
+    session or apply a fix twice. The store retries once itself where that is safe (a
+    pooled connection found dead after a Redis restart) and checks a commit whose reply
+    was lost.
+    """
 
     def __init__(
         self,
@@ -155,11 +173,17 @@ class RedisSessionStore:
         ttl_seconds: float = 3600.0,
         prefix: str = "credloc:session:",
         retries: int = 50,
+        timeout_s: float = 2.0,
     ):
         import redis
+        from redis.backoff import NoBackoff
+        from redis.retry import Retry
 
         self._redis_mod = redis
-        self.client = redis.Redis.from_url(url, socket_timeout=5.0, socket_connect_timeout=5.0)
+        self.client = redis.Redis.from_url(
+            url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
+            retry=Retry(NoBackoff(), 0),
+        )  # fmt: skip
         self.ttl_ms = int(ttl_seconds * 1000)
         self.prefix = prefix
         self.retries = retries
@@ -167,23 +191,68 @@ class RedisSessionStore:
     def _key(self, session_id: str) -> str:
         return f"{self.prefix}{session_id}"
 
+    def _unavailable(
+        self, exc: Exception, outcome: str = "not_applied", **detail: Any
+    ) -> SessionStoreUnavailable:
+        what = {
+            "not_applied": "nothing was changed; retry when the store is back",
+            "unknown": "the connection broke while committing, so the update may or may not "
+            "have been applied: GET the session and compare its revision",
+        }[outcome]
+        return SessionStoreUnavailable(
+            f"session store unavailable ({type(exc).__name__}: {exc}); {what}",
+            detail={"store": "redis", "outcome": outcome, **detail},
+        )
+
+    def _call(self, fn: Callable[[], Any]) -> Any:
+        """A read or idempotent command, tried again once on a broken connection."""
+        for attempt in (0, 1):
+            try:
+                return fn()
+            except self._redis_mod.ConnectionError as exc:
+                if attempt:
+                    raise self._unavailable(exc) from exc
+            except self._redis_mod.RedisError as exc:  # timeout, server error
+                raise self._unavailable(exc) from exc
+        raise AssertionError("unreachable")
+
     def create(self, record: SessionRecord) -> None:
-        if not self.client.set(self._key(record.id), record.to_json(), px=self.ttl_ms, nx=True):
-            raise SessionConflict(f"session {record.id!r} already exists")
+        key, value = self._key(record.id), record.to_json()
+        for attempt in (0, 1):
+            try:
+                if self.client.set(key, value, px=self.ttl_ms, nx=True):
+                    return
+                if attempt and self.client.get(key) == value.encode():
+                    return  # the first try landed before its reply was lost
+                raise SessionConflict(f"session {record.id!r} already exists")
+            except self._redis_mod.ConnectionError as exc:
+                if attempt:
+                    raise self._unavailable(exc) from exc
+            except self._redis_mod.RedisError as exc:
+                raise self._unavailable(exc) from exc
 
     def get(self, session_id: str) -> SessionRecord:
-        raw = self.client.get(self._key(session_id))
+        raw = self._call(lambda: self.client.get(self._key(session_id)))
         if raw is None:
             raise UnknownSession(f"no session {session_id!r} (never created, deleted or expired)")
         return SessionRecord.from_json(raw)
 
     def delete(self, session_id: str) -> None:
-        if not self.client.delete(self._key(session_id)):
+        tries = [0]
+
+        def delete() -> int:
+            tries[0] += 1
+            return int(self.client.delete(self._key(session_id)))
+
+        # a second try finding nothing: the first one deleted it before its reply was lost
+        if not self._call(delete) and tries[0] == 1:
             raise UnknownSession(f"no session {session_id!r}")
 
     def update(self, session_id: str, fn: Mutator) -> SessionRecord:
         key = self._key(session_id)
+        broken = 0  # connections lost so far (one is retried: a pooled one found dead)
         for _ in range(self.retries):
+            new: SessionRecord | None = None  # set once the commit is under way
             with self.client.pipeline() as pipe:
                 try:
                     pipe.watch(key)
@@ -191,22 +260,48 @@ class RedisSessionStore:
                     if raw is None:
                         raise UnknownSession(f"no session {session_id!r}")
                     old = SessionRecord.from_json(raw)
-                    new = _bump(old, fn(old))
+                    pending = _bump(old, fn(old))
                     pipe.multi()
-                    pipe.set(key, new.to_json(), px=self.ttl_ms)
+                    pipe.set(key, pending.to_json(), px=self.ttl_ms)
+                    new = pending
                     pipe.execute()
                     return new
-                except self._redis_mod.WatchError:
-                    continue  # another replica wrote first: re-read and re-apply
+                except self._redis_mod.WatchError as exc:
+                    # redis-py also reports a connection broken while watching as WatchError
+                    if not isinstance(exc.__context__, self._redis_mod.RedisError):
+                        continue  # another replica wrote first: re-read and re-apply
+                    lost: Exception = exc.__context__
+                except self._redis_mod.RedisError as exc:
+                    lost = exc
+            if new is not None:  # did the commit land before the connection broke?
+                landed: bool | None
+                try:
+                    landed = self.client.get(key) == new.to_json().encode()
+                except self._redis_mod.RedisError:
+                    landed = None
+                if landed:
+                    return new
+                if landed is None or not isinstance(lost, self._redis_mod.ConnectionError):
+                    # Redis cannot be asked, or a timed-out commit may still be running
+                    raise self._unavailable(
+                        lost, "unknown", revision_if_applied=new.revision
+                    ) from lost
+            broken += 1
+            if broken > 1 or not isinstance(lost, self._redis_mod.ConnectionError):
+                raise self._unavailable(lost) from lost
         raise SessionConflict(f"session {session_id!r}: too many concurrent updates, retry")
 
     def count(self) -> int:
-        return sum(1 for _ in self.client.scan_iter(match=f"{self.prefix}*", count=500))
+        return int(
+            self._call(
+                lambda: sum(1 for _ in self.client.scan_iter(match=f"{self.prefix}*", count=500))
+            )
+        )
 
     def ping(self) -> bool:
         try:
-            return bool(self.client.ping())
-        except self._redis_mod.RedisError:
+            return bool(self._call(self.client.ping))
+        except SessionStoreUnavailable:
             return False
 
     def close(self) -> None:

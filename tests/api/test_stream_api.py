@@ -232,3 +232,53 @@ def test_readyz_follows_the_session_store(gardens_point_map: Path, tmp_path: Pat
             assert c.get("/readyz").status_code == 200
     finally:
         server.stop()
+
+
+@pytest.mark.redis
+def test_a_dead_session_store_gives_json_503_and_the_session_resumes(
+    sim_tiny_map: Path, tmp_path: Path
+) -> None:
+    """Redis killed under a live session: fixes, reads, creates and deletes were 500
+    (redis.ConnectionError unhandled) and /metrics too. Now each is a JSON 503 that says
+    nothing was changed; after Redis restarts on its data the session continues from
+    its revision, the refused fix not applied."""
+    from tests.conftest import RedisServer
+
+    if not shutil.which("redis-server"):
+        pytest.skip("redis-server not installed (CI installs it)")
+    server = RedisServer(tmp_path)
+    server.start()
+    fix = {"covariance": [[1, 0], [0, 1]], "heading": 0.0}
+    try:
+        settings = Settings(map_dir=sim_tiny_map, session_store=server.url)
+        with TestClient(create_app(settings)) as c:
+            sid = c.post("/v1/sessions", json={"vehicle_id": "car"}).json()["id"]
+            for k in range(2):
+                r = c.post(f"/v1/sessions/{sid}/fixes",
+                           json={**fix, "timestamp": float(k), "position": {"x": 2.0 * k, "y": 0}})  # fmt: skip
+                assert r.status_code == 200
+            server.proc.kill()  # type: ignore[union-attr]
+            server.proc.wait(10)  # type: ignore[union-attr]
+            server.proc = None
+            refused = [
+                c.post(f"/v1/sessions/{sid}/fixes",
+                       json={**fix, "timestamp": 2.0, "position": {"x": 4.0, "y": 0}}),
+                c.get(f"/v1/sessions/{sid}"),
+                c.post("/v1/sessions", json={"vehicle_id": "other"}),
+                c.delete(f"/v1/sessions/{sid}"),
+            ]  # fmt: skip
+            for r in refused:
+                assert r.status_code == 503, r.text
+                assert r.json()["error"]["code"] == "session_store_unavailable"
+                assert r.json()["error"]["detail"]["outcome"] == "not_applied"
+            assert c.get("/readyz").json()["session_store"] == "unavailable"
+            assert c.get("/metrics").status_code == 200  # scraping goes on without Redis
+            server.start()  # same port and append-only file
+            got = c.get(f"/v1/sessions/{sid}").json()
+            assert (got["revision"], got["n_frames"], got["last_timestamp"]) == (2, 2, 1.0)
+            r = c.post(f"/v1/sessions/{sid}/fixes",
+                       json={**fix, "timestamp": 2.0, "position": {"x": 4.0, "y": 0}})  # fmt: skip
+            assert r.status_code == 200 and r.json()["revision"] == 3
+            assert c.get(f"/v1/sessions/{sid}").json()["n_frames"] == 3
+    finally:
+        server.stop()

@@ -166,3 +166,82 @@ def test_record_from_before_the_start_anchor_loads_with_the_heading_known() -> N
     d["format_version"] = 1
     back = SessionRecord.from_json(json.dumps(d))
     assert back.start_anchor is None and back.format_version == 1
+
+
+def _kill(server) -> None:
+    """SIGKILL: Redis dies without a goodbye (no final AOF rewrite, no client goodbyes)."""
+    server.proc.kill()
+    server.proc.wait(10)
+    server.proc = None
+
+
+@pytest.mark.redis
+def test_redis_down_gives_unavailable_and_a_restart_continues_the_session(
+    redis_server, tmp_path
+) -> None:
+    """Every call raised redis.ConnectionError (a 500 at the API); now each raises
+    SessionStoreUnavailable saying nothing was changed, and after a restart on the same
+    port and data (append-only file) the session goes on from its last revision."""
+    from app.storage.sessions import SessionStoreUnavailable
+    from tests.conftest import RedisServer
+
+    server = RedisServer(tmp_path)
+    server.start()
+    s = RedisSessionStore(server.url, ttl_seconds=60)
+    try:
+        r = _record()
+        s.create(r)
+        for _ in range(2):
+            s.update(r.id, lambda old: replace(old, n_frames=old.n_frames + 1))
+        _kill(server)
+        calls = {
+            "get": lambda: s.get(r.id),
+            "update": lambda: s.update(r.id, lambda old: replace(old, n_frames=99)),
+            "create": lambda: s.create(_record()),
+            "delete": lambda: s.delete(r.id),
+            "count": s.count,
+        }
+        for name, call in calls.items():
+            with pytest.raises(SessionStoreUnavailable) as err:
+                call()
+            assert err.value.detail["outcome"] == "not_applied", name
+        assert s.ping() is False
+        server.start()  # same port, same directory: the append-only file is replayed
+        assert s.ping() is True
+        back = s.get(r.id)
+        assert (back.revision, back.n_frames) == (2, 2)  # the refused update never landed
+        after = s.update(r.id, lambda old: replace(old, n_frames=old.n_frames + 1))
+        assert (after.revision, after.n_frames) == (3, 3)
+        assert s.count() == 1
+    finally:
+        s.close()
+        server.stop()
+
+
+@pytest.mark.redis
+def test_a_connection_broken_during_an_update_applies_it_once(redis_server) -> None:
+    """The store's connection is killed (CLIENT KILL, by another client) between the
+    read and the commit: the store checks the commit did not land, retries on a new
+    connection and applies the update once."""
+    import redis
+
+    s = RedisSessionStore(redis_server.url, prefix=f"t{uuid.uuid4().hex[:6]}:")
+    admin = redis.Redis.from_url(redis_server.url)
+    r = _record()
+    s.create(r)
+    calls = [0]
+
+    def bump_once_killing_the_first_connection(old: SessionRecord) -> SessionRecord:
+        calls[0] += 1
+        if calls[0] == 1:
+            admin.client_kill_filter(_type="normal", skipme=True)
+        return replace(old, n_frames=old.n_frames + 1)
+
+    try:
+        new = s.update(r.id, bump_once_killing_the_first_connection)
+        assert calls[0] == 2
+        assert (new.revision, new.n_frames) == (1, 1)
+        assert s.get(r.id) == new
+    finally:
+        s.close()
+        admin.close()
