@@ -274,15 +274,12 @@ class RedisSessionStore:
                 except self._redis_mod.RedisError as exc:
                     lost = exc
             if new is not None:  # did the commit land before the connection broke?
-                landed: bool | None
-                try:
-                    landed = self.client.get(key) == new.to_json().encode()
-                except self._redis_mod.RedisError:
-                    landed = None
-                if landed:
+                outcome = self._commit_outcome(key, new)
+                if outcome == "landed":
                     return new
-                if landed is None or not isinstance(lost, self._redis_mod.ConnectionError):
-                    # Redis cannot be asked, or a timed-out commit may still be running
+                if outcome == "unknown" or not isinstance(lost, self._redis_mod.ConnectionError):
+                    # Redis cannot be asked, another write came in between (ours may be
+                    # under it), or a timed-out commit may still be running
                     raise self._unavailable(
                         lost, "unknown", revision_if_applied=new.revision
                     ) from lost
@@ -290,6 +287,23 @@ class RedisSessionStore:
             if broken > 1 or not isinstance(lost, self._redis_mod.ConnectionError):
                 raise self._unavailable(lost) from lost
         raise SessionConflict(f"session {session_id!r}: too many concurrent updates, retry")
+
+    def _commit_outcome(self, key: str, new: SessionRecord) -> str:
+        """After a commit whose reply was lost: "landed" (the key holds our record),
+        "not_landed" (it holds a revision at most ours that is not ours: the one we read,
+        or a competing write that WATCH made ours lose to; or the key is gone) or
+        "unknown" (Redis cannot be asked, or a later write may sit on top of ours)."""
+        try:
+            raw = self.client.get(key)
+        except self._redis_mod.RedisError:
+            return "unknown"
+        if raw is None:
+            return "not_landed"  # deleted or expired: the retry says unknown session
+        if raw == new.to_json().encode():
+            return "landed"
+        if SessionRecord.from_json(raw).revision <= new.revision:
+            return "not_landed"
+        return "unknown"
 
     def count(self) -> int:
         return int(

@@ -245,3 +245,38 @@ def test_a_connection_broken_during_an_update_applies_it_once(redis_server) -> N
     finally:
         s.close()
         admin.close()
+
+
+def test_a_broken_commit_under_a_later_write_is_reported_unknown_not_reapplied(
+    redis_server,
+) -> None:
+    """The store's connection is killed during its commit while two later writes (by
+    another replica) land on the key: whether ours is under them cannot be told from
+    the key, so the store answers "unknown" (503) instead of applying the update again."""
+    import redis
+
+    from app.storage.sessions import SessionStoreUnavailable
+
+    s = RedisSessionStore(redis_server.url, prefix=f"t{uuid.uuid4().hex[:6]}:")
+    admin = redis.Redis.from_url(redis_server.url)
+    r = _record()
+    s.create(r)
+    later = replace(r, revision=2, n_frames=7)
+    calls = [0]
+
+    def bump_while_others_write(old: SessionRecord) -> SessionRecord:
+        calls[0] += 1
+        admin.set(s._key(r.id), later.to_json())
+        admin.client_kill_filter(_type="normal", skipme=True)
+        return replace(old, n_frames=old.n_frames + 1)
+
+    try:
+        with pytest.raises(SessionStoreUnavailable) as err:
+            s.update(r.id, bump_while_others_write)
+        assert calls[0] == 1
+        assert err.value.detail["outcome"] == "unknown"
+        assert err.value.detail["revision_if_applied"] == 1
+        assert s.get(r.id) == later  # the other replica's write, nothing re-applied on it
+    finally:
+        s.close()
+        admin.close()
