@@ -90,7 +90,7 @@ class SessionOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     preset: Literal["car", "pedestrian"] = "car"
     chi2_level: float | None = Field(None, gt=0.0, lt=1.0, allow_inf_nan=False)
-    reject_outliers: bool | None = None
+    reject_outliers: bool | None = Field(None, strict=True)  # true or false, not "yes" or 1
     restart_after: int | None = Field(
         None,
         ge=0,

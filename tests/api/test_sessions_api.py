@@ -171,9 +171,10 @@ def test_unknown_session_is_404(client: TestClient, method: str, path: str, payl
         {"vehicle_id": "v", "options": {"restart_after": -1}},
         {"vehicle_id": "v", "options": {"restart_after": 2.5}},
         {"vehicle_id": "v", "filter": "spf", "options": {"gsf_components": 3}},
+        {"vehicle_id": "v", "options": {"reject_outliers": "yes"}},
     ],
     ids=["empty-vehicle", "filter", "preset", "restart-negative", "restart-fraction",
-         "gsf-option-on-spf"],
+         "gsf-option-on-spf", "reject-outliers-not-a-bool"],
 )  # fmt: skip
 def test_invalid_session_create_is_422(client: TestClient, payload: dict) -> None:
     r = client.post("/v1/sessions", json=payload)
