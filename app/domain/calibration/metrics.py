@@ -181,6 +181,18 @@ def block_length(timestamps: npt.ArrayLike, seconds: float) -> int:
     return max(int(round(seconds / float(np.median(steps)))), 1)
 
 
+def _resampled_means(
+    cols: FloatArray, n_boot: int, rng: np.random.Generator, block: int
+) -> FloatArray:
+    """Column means (n_boot, K) of ``cols`` (N, K) over :func:`bootstrap_indices`
+    resamples, drawn 100 at a time (bounded memory)."""
+    means = np.empty((n_boot, cols.shape[1]))
+    for start in range(0, n_boot, 100):
+        idx = bootstrap_indices(cols.shape[0], min(100, n_boot - start), rng, block)
+        means[start : start + idx.shape[0]] = cols[idx].mean(axis=1)
+    return means
+
+
 def bootstrap_mean_ci(
     values: npt.ArrayLike,
     *,
@@ -195,12 +207,7 @@ def bootstrap_mean_ci(
     if v.shape[0] == 0:
         nan = np.full(v.shape[1:], np.nan)
         return nan, nan.copy()
-    cols = v.reshape(v.shape[0], -1)
-    rng = np.random.default_rng(seed)
-    means = np.empty((n_boot, cols.shape[1]))
-    for start in range(0, n_boot, 100):
-        idx = bootstrap_indices(cols.shape[0], min(100, n_boot - start), rng, block)
-        means[start : start + idx.shape[0]] = cols[idx].mean(axis=1)
+    means = _resampled_means(v.reshape(v.shape[0], -1), n_boot, np.random.default_rng(seed), block)
     alpha = 0.5 * (1.0 - ci)
     lo, hi = np.quantile(means, [alpha, 1.0 - alpha], axis=0)
     return lo.reshape(v.shape[1:]), hi.reshape(v.shape[1:])
@@ -227,12 +234,8 @@ def bootstrap_ece(
     lv = scores.levels[mask]
     if scores.n == 0:
         return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    eces = np.empty(n_boot)
-    for start in range(0, n_boot, 100):
-        idx = bootstrap_indices(scores.n, min(100, n_boot - start), rng, block)
-        p = inc[idx].mean(axis=1)  # (b, L)
-        eces[start : start + idx.shape[0]] = np.abs(p - lv[None, :]).mean(axis=1)
+    p = _resampled_means(inc, n_boot, np.random.default_rng(seed), block)  # (n_boot, L)
+    eces = np.abs(p - lv[None, :]).mean(axis=1)
     alpha = 0.5 * (1.0 - ci)
     lo, hi = np.quantile(eces, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
