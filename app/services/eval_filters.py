@@ -76,12 +76,14 @@ class FilterRun:
     n_rejected: int = 0  # fixes the chi-square gate kept out (reject_outliers only)
     n_restarts: int = 0  # track-loss restarts (restart_after fixes in a row failed the gate)
 
+    def distances(self, truth: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Distance (m) from the posterior mean to the truth at each scored frame."""
+        s = self.started
+        return np.asarray(np.linalg.norm(self.mean_xy[s] - truth[s], axis=1))
+
     def d_err(self, truth: npt.NDArray[np.float64]) -> float | None:
         """Mean distance error over the frames after the first fix; None if there was none."""
-        s = self.started
-        if not s.any():
-            return None
-        return float(np.mean(np.linalg.norm(self.mean_xy[s] - truth[s], axis=1)))
+        return float(np.mean(self.distances(truth))) if self.started.any() else None
 
     def credibility(self) -> dict[str, float | None]:
         lv = self.level_of_truth[self.started]
@@ -94,7 +96,7 @@ class FilterRun:
         s = self.started
         if not s.any():
             return {"d_err_ci_m": None, "credibility_ci": dict.fromkeys(map(str, LEVELS))}
-        dist = np.linalg.norm(self.mean_xy[s] - truth[s], axis=1)
+        dist = self.distances(truth)
         inside = self.level_of_truth[s][:, None] <= np.asarray(LEVELS)[None, :]
         lo, hi = bootstrap_mean_ci(np.column_stack([dist, inside]), block=block)
         return {
