@@ -23,7 +23,8 @@ MAX_ODOMETRY_STD = 1e6  # speed_std (m/s) and yaw_rate_std (rad/s)
 Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M, allow_inf_nan=False)]
 
 
-def _seconds(t: float) -> float:
+def seconds(t: float) -> float:
+    """A timestamp check (pydantic ``AfterValidator``): seconds, not milliseconds."""
     if abs(t) > MAX_TIMESTAMP_S:
         raise ValueError(
             f"timestamp must be in seconds, at most {MAX_TIMESTAMP_S:g} in size; got {t:g} "
@@ -33,7 +34,7 @@ def _seconds(t: float) -> float:
 
 
 Timestamp = Annotated[
-    float, Field(allow_inf_nan=False, description="seconds"), AfterValidator(_seconds)
+    float, Field(allow_inf_nan=False, description="seconds"), AfterValidator(seconds)
 ]
 
 

@@ -205,7 +205,8 @@ class RedisSessionStore:
         )
 
     def _call(self, fn: Callable[[], Any]) -> Any:
-        """A read or idempotent command, tried again once on a broken connection."""
+        """A command tried again once on a broken connection (a write that must tell a
+        retry from a first try counts its calls: ``create``, ``delete``)."""
         for attempt in (0, 1):
             try:
                 return fn()
@@ -218,18 +219,18 @@ class RedisSessionStore:
 
     def create(self, record: SessionRecord) -> None:
         key, value = self._key(record.id), record.to_json()
-        for attempt in (0, 1):
-            try:
-                if self.client.set(key, value, px=self.ttl_ms, nx=True):
-                    return
-                if attempt and self.client.get(key) == value.encode():
-                    return  # the first try landed before its reply was lost
-                raise SessionConflict(f"session {record.id!r} already exists")
-            except self._redis_mod.ConnectionError as exc:
-                if attempt:
-                    raise self._unavailable(exc) from exc
-            except self._redis_mod.RedisError as exc:
-                raise self._unavailable(exc) from exc
+        tries = [0]
+
+        def set_new() -> bool:
+            tries[0] += 1
+            return bool(self.client.set(key, value, px=self.ttl_ms, nx=True))
+
+        if self._call(set_new):
+            return
+        # a second try finding the key: the first one set it before its reply was lost
+        if tries[0] > 1 and self._call(lambda: self.client.get(key)) == value.encode():
+            return
+        raise SessionConflict(f"session {record.id!r} already exists")
 
     def get(self, session_id: str) -> SessionRecord:
         raw = self._call(lambda: self.client.get(self._key(session_id)))

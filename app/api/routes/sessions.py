@@ -8,18 +8,19 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
+from pydantic import AfterValidator
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SessionsDep, SettingsDep
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
     MAX_SPEED,
-    MAX_TIMESTAMP_S,
     MAX_YAW_RATE,
     FixIn,
     OdometryIn,
     SessionCreate,
     SessionOut,
+    seconds,
 )
 from app.api.uploads import locate_checked, read_image, require_multipart
 from app.domain.filters import Odometry
@@ -55,12 +56,14 @@ def measurement_of(fix: FixIn) -> Measurement:
     if fix.covariance is not None:
         error = Gaussian(np.zeros(2), np.asarray(fix.covariance))
     else:
-        assert fix.gmm is not None
-        core = [c for c in fix.gmm if not c.wrong_place] or fix.gmm
-        w = np.array([c.weight for c in core])
+        assert fix.gmm is not None and mixture is not None
+        # without a marked wrong-place floor (FixIn keeps at least one component), which
+        # would make every such fix +-100s of m
+        keep = np.array([not c.wrong_place for c in fix.gmm])
+        w = mixture.weights[keep]
         error = GaussianMixture(
-            w / w.sum(), np.array([c.mean for c in core]), np.array([c.covariance for c in core])
-        ).moment_matched()  # a wrong-place floor would make every fix +-100s of m
+            w / w.sum(), mixture.means[keep], mixture.covs[keep]
+        ).moment_matched()
     return Measurement(
         fix.timestamp,
         np.array([fix.position.x, fix.position.y]),
@@ -161,13 +164,7 @@ async def post_frame(
     settings: SettingsDep,
     image: Annotated[UploadFile, File(description="the camera frame")],
     timestamp: Annotated[
-        float,
-        Form(
-            ge=-MAX_TIMESTAMP_S,
-            le=MAX_TIMESTAMP_S,
-            allow_inf_nan=False,
-            description="capture time (s)",
-        ),
+        float, Form(allow_inf_nan=False, description="capture time (s)"), AfterValidator(seconds)
     ],
     speed: Annotated[float | None, Form(ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False)] = None,
     speed_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.5,
