@@ -47,10 +47,14 @@ def test_a_persistent_offset_is_credible_only_when_carried(rng, kind: str) -> No
     filt = SigmaPointFilter(config) if kind == "spf" else GaussianSumFilter()
     told = biased_runs(rng, filt, config, rho=0.8, rho_told=0.8, runs=300, n=25)
     naive = biased_runs(rng, filt, config, rho=0.8, rho_told=0.0, runs=300, n=25)
-    # 300 tracks: the binomial standard error at 0.95 is ~1.3 points
+    # 300 tracks: the binomial standard error is ~1.3 points at 0.95, ~2.7 at 0.68, and
+    # ~2.3 at the naive filter's ~0.81 (0.807 on one machine, 0.79 on another): each
+    # bound sits at least 3 of them from what it is checked against
     assert abs(np.mean(told <= 0.95) - 0.95) < 0.04
     assert abs(np.mean(told <= 0.68) - 0.68) < 0.08
-    assert np.mean(naive <= 0.95) < 0.80  # averaging the offset away: overconfident
+    # averaging the offset away is overconfident: midway between ~0.81 and the 0.95
+    # that carrying it gives, > 3 standard errors from both
+    assert np.mean(naive <= 0.95) < 0.88
 
 
 def test_zero_persistence_changes_nothing(rng) -> None:
