@@ -89,7 +89,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_build_map(args: argparse.Namespace) -> int:
-    from app.services.mapbuild import IndexSettings, build_map
+    from app.pipeline.mapbuild import IndexSettings, build_map
 
     settings = IndexSettings(index_kind=args.index_kind)
     build_map(Path(args.bundle), preset=args.preset, settings=settings, progress=not args.quiet)
@@ -97,7 +97,7 @@ def cmd_build_map(args: argparse.Namespace) -> int:
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
-    from app.services.localization import Localizer, result_to_dict
+    from app.services.localizer import Localizer, result_to_dict
     from app.storage.bundle import open_bundle
 
     localizer = Localizer.from_bundle(open_bundle(args.bundle, require=("features", "index")))
@@ -171,7 +171,7 @@ def _report_build(result: dict[str, Any], progress_json: bool) -> None:
 
 
 def cmd_build_error_models(args: argparse.Namespace) -> int:
-    from app.services.errormodels import build_error_models
+    from app.pipeline.modelbuild import build_error_models
 
     result = build_error_models(
         Path(args.bundle),
@@ -188,11 +188,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.out and args.what != "retrieval":  # fail before the run, not after it
         Path(args.out).mkdir(parents=True, exist_ok=True)
     if args.what == "retrieval":
-        from app.services.eval_retrieval import evaluate_retrieval
+        from app.evaluation.retrieval import evaluate_retrieval
 
         report = evaluate_retrieval(Path(args.bundle), args.queries, mode=args.mode, n=args.top_n)
     elif args.what == "calibration":
-        from app.services.errormodels import evaluate_calibration
+        from app.evaluation.calibration import evaluate_calibration
 
         report = evaluate_calibration(
             Path(args.bundle), args.queries, config=_error_model_config(args),
@@ -201,7 +201,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             pair_stride=args.pair_stride,
         )  # fmt: skip
     else:
-        from app.services.eval_filters import evaluate_filters
+        from app.evaluation.filters import evaluate_filters
 
         report = evaluate_filters(
             Path(args.bundle), args.queries, corrupt=args.corrupt,
@@ -237,10 +237,10 @@ def ensure_demo_map(map_dir: Path, preset: str = "demo") -> None:
 
     Every step is resumable, so an interrupted first start picks up where it stopped.
     """
-    from app.services.errormodels import build_error_models
-    from app.services.mapbuild import build_map
+    from app.pipeline.mapbuild import build_map
+    from app.pipeline.modelbuild import build_error_models
     from app.storage.bundle import BundleError, BundleNotFound, open_bundle
-    from app.storage.error_models import ErrorModelStore
+    from app.storage.model_versions import ErrorModelStore
 
     try:
         bundle = open_bundle(map_dir)
@@ -402,9 +402,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # one clear line for expected failures, trace with -v
         from app.domain.errors import CredlocError
         from app.storage.bundle import BundleError
-        from app.storage.error_models import ErrorModelStoreError
         from app.storage.features import FeatureFileError
         from app.storage.importers import ImportErrorDetail
+        from app.storage.model_versions import ErrorModelStoreError
         from app.storage.tables import TableError
 
         expected = (

@@ -17,7 +17,7 @@ from app.api.routes import admin, health, localize, sessions, stream
 from app.api.uploads import BodyLimitMiddleware
 from app.config import Settings, get_settings
 from app.domain.imageio import ImageLimits
-from app.services.localization import LocalizerConfig
+from app.services.localizer import LocalizerConfig
 from app.services.rebuild import RebuildManager, cli_command
 from app.services.runtime import MapRuntime
 from app.services.sessions import SessionDefaults, SessionService

@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from app.domain.calibration.metrics import ECE_LEVELS
 from app.domain.error_model.records import ErrorRecords
-from app.services.errormodels import Workspace
+from app.pipeline.modelbuild import Workspace
 from app.storage.bundle import open_bundle
 
 LEVELS = np.asarray(ECE_LEVELS)

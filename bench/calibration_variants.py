@@ -40,7 +40,7 @@ import numpy as np
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
-from app.services.errormodels import Workspace, fit_condition_classifier, fit_models, score
+from app.pipeline.modelbuild import Workspace, fit_condition_classifier, fit_models, score
 from app.storage.bundle import open_bundle
 
 Models = dict[str, TraversalErrorModel]

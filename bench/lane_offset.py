@@ -25,7 +25,7 @@ from app.domain.features.presets import DEFAULT_PRESET, get_preset  # noqa: E402
 from app.domain.matching.mutual_nn import match_pair  # noqa: E402
 from app.domain.matching.parallax import GroundCamera, relative_offset  # noqa: E402
 from app.domain.matching.verify import MagsacVerifier  # noqa: E402
-from app.services.localization import LocalizerConfig  # noqa: E402
+from app.services.localizer import LocalizerConfig  # noqa: E402
 from app.storage.bundle import MapBundle, open_bundle  # noqa: E402
 from app.storage.features import read_features  # noqa: E402
 

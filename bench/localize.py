@@ -25,8 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.services.localization import Localizer, LocalizerConfig
-from app.services.mapbuild import build_map
+from app.pipeline.mapbuild import build_map
+from app.services.localizer import Localizer, LocalizerConfig
 from app.storage.bundle import MapBundle, open_bundle
 
 STAGES = ("decode", "extract", "retrieve", "match", "verify", "total")

@@ -23,10 +23,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from app.services.errormodels import evaluate_calibration
-from app.services.eval_filters import evaluate_filters
-from app.services.eval_retrieval import evaluate_retrieval
-from app.services.mapbuild import build_map
+from app.evaluation.calibration import evaluate_calibration
+from app.evaluation.filters import evaluate_filters
+from app.evaluation.retrieval import evaluate_retrieval
+from app.pipeline.mapbuild import build_map
 from app.storage.bundle import BundleError, open_bundle
 from app.storage.importers import import_gardens_point
 

@@ -108,7 +108,7 @@ def gardens_point_features(
 
     Read-only for tests: copy it before changing anything.
     """
-    from app.services.mapbuild import build_map
+    from app.pipeline.mapbuild import build_map
 
     out = tmp_path_factory.mktemp("gpfeat") / "gardens_point"
     shutil.copytree(gardens_point_bundle, out)
@@ -127,7 +127,7 @@ def gardens_point_held_out(
     """
     from dataclasses import replace
 
-    from app.services.mapbuild import build_map
+    from app.pipeline.mapbuild import build_map
     from app.storage.bundle import open_bundle
 
     made: dict[str, Path] = {}
@@ -157,7 +157,7 @@ def gardens_point_map(
     Built once per test session (features reused, then the cross-validation); tests
     that change the map copy it first.
     """
-    from app.services.errormodels import build_error_models
+    from app.pipeline.modelbuild import build_error_models
 
     out = tmp_path_factory.mktemp("gpmap") / "gardens_point"
     shutil.copytree(gardens_point_features, out)
@@ -168,8 +168,8 @@ def gardens_point_map(
 @pytest.fixture(scope="session")
 def sim_tiny_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The simulator's ``tiny`` preset, built and with error models (no shared data needed)."""
-    from app.services.errormodels import build_error_models
-    from app.services.mapbuild import build_map
+    from app.pipeline.mapbuild import build_map
+    from app.pipeline.modelbuild import build_error_models
     from app.sim.presets import simulate_bundle
 
     out = tmp_path_factory.mktemp("simtiny") / "tiny"

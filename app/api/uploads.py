@@ -13,7 +13,7 @@ from app.domain.errors import CredlocError
 from app.domain.imageio import read_header
 
 if TYPE_CHECKING:
-    from app.services.locate import Located, LocateService
+    from app.services.fixes import FixService, Located
 
 # the smallest image the pipeline can take: the condition classifier's statistics need
 # at least 2 px across after it shrinks the long side to 160 px (so a long thin strip
@@ -121,7 +121,7 @@ def parse_levels(text: str | None, default: tuple[float, ...]) -> tuple[float, .
     return levels
 
 
-def check_image_shape(data: bytes, service: LocateService) -> None:
+def check_image_shape(data: bytes, service: FixService) -> None:
     """422 ``image_too_small`` for an image too small or too thin to localize.
 
     Only the header is read. Header problems (undecodable, too large, bombs) are left
@@ -143,7 +143,7 @@ def check_image_shape(data: bytes, service: LocateService) -> None:
         )  # fmt: skip
 
 
-def locate_checked(service: LocateService, data: bytes, *args: Any) -> Located:
+def locate_checked(service: FixService, data: bytes, *args: Any) -> Located:
     """``service.locate(data, *args)`` after the image-shape check (which comes after
     the 503 for missing error models, as the other image checks do)."""
     if service.models is not None:

@@ -2,7 +2,7 @@
 
 A rebuild runs ``credloc build-error-models`` as a child process: it uses its own
 core(s), cannot crash the server, and writes a new version beside the served one
-(``app/storage/error_models.py`` stages, validates and only then swaps ``CURRENT``).
+(``app/storage/model_versions.py`` stages, validates and only then swaps ``CURRENT``).
 The child reports progress as JSON lines on stdout; this module turns them into a
 job record the admin API shows. A child that fails or is killed leaves ``CURRENT``
 — and so the served models — as they were.

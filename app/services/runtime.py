@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import Any
 
 from app.domain.imageio import ImageLimits
-from app.services.errormodels import ErrorModelSet, load_current
-from app.services.localization import Localizer, LocalizerConfig
-from app.services.locate import LocateService
+from app.services.fixes import FixService
+from app.services.localizer import Localizer, LocalizerConfig
+from app.services.served_models import ErrorModelSet, load_current
 from app.storage.bundle import MapBundle, open_bundle
-from app.storage.error_models import ErrorModelStore
+from app.storage.model_versions import ErrorModelStore
 
 log = logging.getLogger("credloc.runtime")
 
@@ -29,7 +29,7 @@ log = logging.getLogger("credloc.runtime")
 @dataclass
 class MapRuntime:
     bundle: MapBundle
-    locate: LocateService
+    locate: FixService
     pinned_version: str | None = None
     follow_interval_s: float = 5.0
     _marker: float | None = None
@@ -51,7 +51,7 @@ class MapRuntime:
             log.warning("map %s has no error models yet: /v1/localize answers 503", bundle.root)
         rt = cls(
             bundle,
-            LocateService(localizer, models, limits or ImageLimits()),
+            FixService(localizer, models, limits or ImageLimits()),
             pinned_version=version,
         )
         rt._marker = rt.store.current_marker_mtime()

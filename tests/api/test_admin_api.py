@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from app.config import Settings
 from app.main import create_app
-from app.storage.error_models import ErrorModelStore
+from app.storage.model_versions import ErrorModelStore
 
 TOKEN = "s3cret-admin-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -65,7 +65,7 @@ def test_unknown_job_and_version(client: TestClient) -> None:
 def test_rebuild_refused_while_another_replica_holds_the_lock(
     client: TestClient, map_copy: Path
 ) -> None:
-    from app.storage.error_models import ErrorModelStore
+    from app.storage.model_versions import ErrorModelStore
 
     store = ErrorModelStore(map_copy / "error_models")
     with store.writer_lock():  # what a rebuild child of another replica holds

@@ -211,7 +211,7 @@ def test_a_frame_carries_the_persistent_share_of_the_model_its_filter_uses() -> 
     from app.domain.error_model.fit import fit_error_models
     from app.domain.error_model.records import ErrorRecords
     from app.domain.types import LocalizationResult, Pose2, VerifiedCandidate
-    from app.services.locate import Located
+    from app.services.fixes import Located
 
     rng = np.random.default_rng(0)
     n = 3000  # ten query traversals of 300 frames won by "m": one shared offset + white

@@ -10,7 +10,7 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import RuntimeDep, SettingsDep
 from app.api.uploads import locate_checked, parse_levels, read_image, require_multipart
 from app.domain.geo import enu_to_geodetic
-from app.services.locate import DEFAULT_LEVELS, located_to_dict
+from app.services.fixes import DEFAULT_LEVELS, located_to_dict
 
 router = APIRouter(tags=["localize"])
 

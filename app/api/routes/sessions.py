@@ -138,7 +138,7 @@ def process_frame(
     odo: Odometry | None,
 ) -> dict[str, Any]:
     """Localize a frame and fuse it into the session (runs in a worker thread)."""
-    from app.services.locate import located_to_dict
+    from app.services.fixes import located_to_dict
 
     record = sessions.get(session_id)
     located = locate_checked(runtime.locate, data)

@@ -22,8 +22,8 @@ from app.domain.error_model.base import Uncertainty
 from app.domain.errors import InvalidInput, ModelNotReady
 from app.domain.imageio import ImageLimits, decode_image
 from app.domain.types import LocalizationResult, Measurement, wrap_angle
-from app.services.errormodels import ErrorModelSet
-from app.services.localization import Localizer, result_to_dict
+from app.services.localizer import Localizer, result_to_dict
+from app.services.served_models import ErrorModelSet
 
 DEFAULT_LEVELS = (0.68, 0.95, 0.997)
 HEADING_HINT_TOLERANCE = math.radians(60.0)
@@ -56,7 +56,7 @@ class Located:
                            persistent_fraction=rho)  # fmt: skip
 
 
-class LocateService:
+class FixService:
     def __init__(
         self, localizer: Localizer, models: ErrorModelSet | None, limits: ImageLimits
     ) -> None:
@@ -64,8 +64,8 @@ class LocateService:
         self.models = models
         self.limits = limits
 
-    def with_models(self, models: ErrorModelSet) -> LocateService:
-        return LocateService(self.localizer, models, self.limits)
+    def with_models(self, models: ErrorModelSet) -> FixService:
+        return FixService(self.localizer, models, self.limits)
 
     def locate(
         self,

@@ -15,13 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.services.crossval import QueryRun, pair_run, winner_run
-from app.services.errormodels import (
-    Workspace,
-    build_error_models,
-    load_current,
-    self_check_warnings,
-)
+from app.pipeline.crossval import QueryRun, pair_run, winner_run
+from app.pipeline.modelbuild import Workspace, build_error_models, self_check_warnings
+from app.services.served_models import load_current
 from app.storage.bundle import open_bundle
 
 pytestmark = pytest.mark.slow
@@ -114,7 +110,7 @@ def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path
 
 
 def test_evaluate_filters_can_gate_outliers(tiny: Path) -> None:
-    from app.services.eval_filters import evaluate_filters
+    from app.evaluation.filters import evaluate_filters
 
     query = open_bundle(tiny).traversal_names("query")[0]
     off = evaluate_filters(tiny, [query])[query]
@@ -154,7 +150,7 @@ def test_winner_run_picks_the_most_inliers_among_fixes_per_frame() -> None:
 def test_a_traversal_that_never_wins_borrows_everyone_s_records() -> None:
     from app.domain.error_model.config import ErrorModelConfig
     from app.domain.error_model.records import ErrorRecords
-    from app.services.errormodels import MIN_OWN_FIXES, fit_models
+    from app.pipeline.modelbuild import MIN_OWN_FIXES, fit_models
 
     rng = np.random.default_rng(0)
     n = 4 * MIN_OWN_FIXES
@@ -187,7 +183,7 @@ def test_the_demo_bootstrap_builds_a_servable_map_and_resumes(tmp_path: Path) ->
 
 @pytest.mark.parametrize("kind", ["blur", "saltpepper"])
 def test_evaluate_filters_with_corrupted_frames(tiny: Path, kind: str) -> None:
-    from app.services.eval_filters import evaluate_filters
+    from app.evaluation.filters import evaluate_filters
 
     query = open_bundle(tiny).traversal_names("query")[0]
     report = evaluate_filters(tiny, [query], corrupt=kind, out_dir=tiny / "out")[query]

@@ -13,8 +13,8 @@ import pytest
 from app.domain.features.base import LocalFeatureSet
 from app.domain.features.presets import make_extractor
 from app.domain.features.sift import SiftLocalFeatures
-from app.services.localization import Localizer
-from app.services.mapbuild import IndexSettings, build_map
+from app.pipeline.mapbuild import IndexSettings, build_map
+from app.services.localizer import Localizer
 from app.storage.bundle import BundleError, MapBundle, open_bundle
 from app.storage.features import partial_path
 from app.storage.globals import load_index, load_vocabulary

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from app.services.errormodels import evaluate_calibration
+from app.evaluation.calibration import evaluate_calibration
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 TRAVERSALS = ("day_left", "day_right", "night_right")

@@ -44,8 +44,8 @@ from app.domain.filters import (
 )
 from app.domain.filters.credibility import belief_position, credible_level
 from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
-from app.services.crossval import QueryRun, ego_error
-from app.services.errormodels import (
+from app.pipeline.crossval import QueryRun, ego_error
+from app.pipeline.modelbuild import (
     BOOTSTRAP_BLOCK_S,
     Workspace,
     condition_statistics,
@@ -181,7 +181,7 @@ def _or_inf(x: float | None) -> float:
 def ws_query_run(
     ws: Workspace, query: str, database: Sequence[str], corrupt: Any = None
 ) -> QueryRun:
-    from app.services.crossval import query_run
+    from app.pipeline.crossval import query_run
 
     return query_run(ws.localizer, ws.cache_dir, query, database, corrupt, ws.workers)
 
@@ -310,7 +310,7 @@ def evaluate_filters(
         report[q]["measurement"] = _measurement_stats(run)
         tracks[q] = (run, runs)
     if out_dir is not None:
-        from app.services.filter_report import write_filter_artifacts
+        from app.evaluation.filter_report import write_filter_artifacts
 
         write_filter_artifacts(report, tracks, Path(out_dir), bundle, corrupt)
     return report

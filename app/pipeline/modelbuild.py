@@ -1,11 +1,11 @@
-"""Build, load and evaluate the per-traversal sensor error models of a map bundle.
+"""Build a version of the per-traversal sensor error models of a map bundle.
 
 ``build_error_models`` runs the cross-validation (``crossval.py``), fits one model
 per database traversal (``app/domain/error_model``), fits the query-condition
 classifier, scores itself by leave-one-traversal-out, and commits a new version
-(``app/storage/error_models.py``: staged, validated, then named in CURRENT).
-``evaluate_calibration`` is the held-out evaluation behind
-``credloc evaluate calibration``.
+(``app/storage/model_versions.py``: staged, validated, then named in CURRENT).
+The held-out scoring here (``Workspace``, ``evaluate_heldout``) is shared with the
+evaluation behind ``credloc evaluate calibration`` (``app/evaluation/calibration.py``).
 """
 
 from __future__ import annotations
@@ -25,13 +25,12 @@ import numpy.typing as npt
 from app.domain.calibration.metrics import block_length, calibration_report, coverage_warnings
 from app.domain.calibration.plots import ece_table_markdown, reliability_diagram
 from app.domain.condition import ConditionClassifier, image_statistics
-from app.domain.error_model.base import Uncertainty
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.evaluate import score_records
 from app.domain.error_model.fit import fit_error_models, fit_traversal, resolved
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
-from app.services.crossval import (
+from app.pipeline.crossval import (
     Progress,
     collect_records,
     pair_run,
@@ -40,76 +39,13 @@ from app.services.crossval import (
     traversal_conditions,
     winner_run,
 )
-from app.services.localization import Localizer, LocalizerConfig
+from app.services.localizer import Localizer, LocalizerConfig
+from app.services.served_models import KINDS, ErrorModelSet
 from app.storage.atomic import atomic_write_json
 from app.storage.bundle import MapBundle, open_bundle
-from app.storage.error_models import ErrorModelStore
+from app.storage.model_versions import ErrorModelStore
 
-log = logging.getLogger("credloc.errormodels")
-KINDS = ("gaussian", "gmm")
-
-
-@dataclass(frozen=True)
-class ErrorModelSet:
-    """One committed version: a model per traversal plus the condition classifier."""
-
-    version: str
-    models: dict[str, TraversalErrorModel]
-    classifier: ConditionClassifier | None
-    meta: dict[str, Any]
-
-    @classmethod
-    def load(cls, store: ErrorModelStore, version: str) -> ErrorModelSet:
-        meta = store.meta(version)
-        models = {
-            t: TraversalErrorModel.from_dict(store.read_json(version, f"{t}.json"))
-            for t in meta["traversals"]
-        }
-        clf = None
-        if (store.path(version) / "condition.json").is_file():
-            clf = ConditionClassifier.from_dict(store.read_json(version, "condition.json"))
-        return cls(version, models, clf, meta)
-
-    def estimate_condition(self, image: npt.NDArray[Any]) -> tuple[str | None, dict[str, float]]:
-        """The query's likely condition (and class probabilities) from its pixels."""
-        if self.classifier is None:
-            return None, {}
-        p = self.classifier.probabilities(image_statistics(image))[0]
-        return self.classifier.labels[int(np.argmax(p))], {
-            lbl: float(v) for lbl, v in zip(self.classifier.labels, p, strict=True)
-        }
-
-    def predict(
-        self,
-        traversal: str,
-        n_kpm: int,
-        heading: float,
-        condition: str | None,
-        kind: str,
-        levels: Sequence[float] | None = None,
-        radius: float | None = None,
-    ) -> Uncertainty:
-        model = self.models.get(traversal)
-        if model is None:
-            from app.domain.errors import ModelNotReady
-
-            raise ModelNotReady(
-                f"error-model version {self.version} has no model for traversal {traversal!r}"
-            )
-        return model.predict(
-            n_kpm,
-            heading,
-            kind=kind,
-            levels=levels,
-            radius=radius,
-            group=model.group_for(condition),
-        )
-
-
-def load_current(bundle: MapBundle, version: str | None = None) -> ErrorModelSet | None:
-    store = ErrorModelStore(bundle.error_models_dir)
-    version = version or store.current()
-    return None if version is None else ErrorModelSet.load(store, version)
+log = logging.getLogger("credloc.modelbuild")
 
 
 # -- condition classifier -------------------------------------------------------------
@@ -304,46 +240,6 @@ def evaluate_heldout(
             }
         )
     return out
-
-
-def evaluate_calibration(
-    bundle_root: Path,
-    queries: Sequence[str],
-    config: ErrorModelConfig | None = None,
-    out_dir: Path | None = None,
-    progress: Progress | None = None,
-    paper_literal: bool = True,
-    pair_stride: int = 1,
-) -> dict[str, Any]:
-    """``credloc evaluate calibration``: held-out queries, models refitted without them."""
-    bundle = open_bundle(bundle_root, require=("features", "index"))
-    unknown = [q for q in queries if q not in bundle.traversal_names()]
-    if unknown:
-        raise KeyError(f"unknown query traversals {unknown}; bundle has {bundle.traversal_names()}")
-    database = [t for t in bundle.traversal_names("database") if t not in queries]
-    if len(database) < 2:
-        raise ValueError(
-            "need at least two database traversals besides the queries to fit error models"
-        )
-    config = config or ErrorModelConfig()
-    ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
-    report = evaluate_heldout(ws, queries, database, config, progress)
-    if paper_literal:  # the same held-out queries scored with the paper's records
-        readings = {
-            "paper_literal": replace(config, fit_on="query", records="pairs"),
-            "all_pairs": replace(config, fit_on="db", records="pairs"),
-        }
-        for name, cfg in readings.items():
-            if cfg == config:
-                continue
-            other = evaluate_heldout(ws, queries, database, cfg)
-            for q in queries:
-                report[q][name] = {k: other[q][k] for k in KINDS if k in other[q]}
-    if out_dir is not None:
-        write_calibration_artifacts(
-            report, Path(out_dir), title=f"{bundle.manifest.name}: held out {', '.join(queries)}"
-        )
-    return report
 
 
 def write_calibration_artifacts(

@@ -17,8 +17,8 @@ import pytest
 import torch
 
 from app.domain.types import LocalizationResult, Pose2, VerifiedCandidate
-from app.services.eval_retrieval import evaluate_retrieval, place_errors, summarize
-from app.services.localization import DEFAULT_MIN_INLIERS, Localizer
+from app.evaluation.retrieval import evaluate_retrieval, place_errors, summarize
+from app.services.localizer import DEFAULT_MIN_INLIERS, Localizer
 from app.storage.bundle import open_bundle
 
 # Floors from the issue (top-1 after verification within +-2 places, per-traversal).

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from app.domain.types import LocalizationResult, VerifiedCandidate
-from app.services.localization import Localizer, LocalizerConfig
+from app.services.localizer import Localizer, LocalizerConfig
 from app.storage.bundle import MapBundle, open_bundle
 from app.storage.features import iter_features
 

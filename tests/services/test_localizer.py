@@ -17,13 +17,13 @@ import pytest
 
 from app.domain.errors import DecompressionBomb, ImageDecodeError, ImageTooLarge
 from app.domain.imageio import ImageLimits
-from app.services.localization import (
+from app.pipeline.mapbuild import build_map
+from app.services.localizer import (
     DEFAULT_MIN_INLIERS,
     Localizer,
     LocalizerConfig,
     result_to_dict,
 )
-from app.services.mapbuild import build_map
 from app.storage.bundle import MapBundle, open_bundle
 from app.storage.tables import TraversalTable
 

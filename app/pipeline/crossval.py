@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from app.domain.error_model.records import ErrorRecords
 from app.domain.types import LocalizationResult, rotation
-from app.services.localization import Localizer
+from app.services.localizer import Localizer
 from app.storage.bundle import MapBundle
 
 log = logging.getLogger("credloc.crossval")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from app.storage.error_models import ErrorModelStore, ErrorModelStoreError, RebuildInProgress
+from app.storage.model_versions import ErrorModelStore, ErrorModelStoreError, RebuildInProgress
 
 
 def _stage_and_commit(store: ErrorModelStore, payload: str, **kw) -> str:
@@ -58,7 +58,7 @@ def test_writer_lock_is_exclusive_across_processes(tmp_path: Path) -> None:
     root = tmp_path / "em"
     store = ErrorModelStore(root)
     code = (
-        "import sys; from app.storage.error_models import ErrorModelStore, RebuildInProgress\n"
+        "import sys; from app.storage.model_versions import ErrorModelStore, RebuildInProgress\n"
         f"s = ErrorModelStore({str(root)!r})\n"
         "try:\n    s.writer_lock().__enter__()\nexcept RebuildInProgress:\n    sys.exit(3)\n"
     )
@@ -79,7 +79,7 @@ def test_a_writer_killed_before_validation_leaves_no_listed_version(tmp_path: Pa
     child = (
         "import sys, time\n"
         "from pathlib import Path\n"
-        "from app.storage.error_models import ErrorModelStore\n"
+        "from app.storage.model_versions import ErrorModelStore\n"
         "store = ErrorModelStore(Path(sys.argv[1]))\n"
         "version, staging = store.stage()\n"
         "(staging / 'a.json').write_text('{}')\n"
