@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -92,7 +93,10 @@ def cmd_build_map(args: argparse.Namespace) -> int:
     from app.pipeline.mapbuild import IndexSettings, build_map
 
     settings = IndexSettings(index_kind=args.index_kind)
-    build_map(Path(args.bundle), preset=args.preset, settings=settings, progress=not args.quiet)
+    summary = build_map(Path(args.bundle), preset=args.preset, settings=settings,
+                        progress=not args.quiet, keep_vocabulary=args.keep_vocabulary)  # fmt: skip
+    for t, fit in summary.get("vocabulary_fit", {}).items():
+        print(f"{t}: {fit['message']}", file=sys.stderr)
     return 0
 
 
@@ -125,7 +129,7 @@ def _progress_printer(json_lines: bool, what: str) -> Callable[[int, int, str], 
 
     def show(done: int, total: int, item: str) -> None:
         if "bar" not in bar:
-            bar["bar"] = tqdm(total=total, desc=what, unit="pair", file=sys.stderr)
+            bar["bar"] = tqdm(total=total, desc=what, unit="task", file=sys.stderr)
         bar["bar"].set_postfix_str(item)
         bar["bar"].update(done - bar["bar"].n)
         if done >= total:
@@ -152,10 +156,12 @@ def _report_build(result: dict[str, Any], progress_json: bool) -> None:
     JSON ``done`` event carrying both."""
     warnings = (result.get("calibration") or {}).get("warnings", [])
     if progress_json:
-        print(json.dumps({"event": "done", "version": result["version"], "warnings": warnings}),
+        print(json.dumps({"event": "done", "version": result["version"],
+                          "map_version": result.get("map_version"), "warnings": warnings}),
               flush=True)  # fmt: skip
     else:
-        print(f"error models {result['version']}: {len(result['traversals'])} traversals, "
+        print(f"error models {result['version']} (map version {result.get('map_version')}): "
+              f"{len(result['traversals'])} traversals, "
               f"{result['n_fixed_records']} fixes of {result['n_records']} records, "
               f"{result['build_seconds']} s")  # fmt: skip
         if warnings:
@@ -179,8 +185,56 @@ def cmd_build_error_models(args: argparse.Namespace) -> int:
         progress=_progress_printer(args.progress_json, "cross-validation"),
         self_check=not args.no_self_check,
         pair_stride=args.pair_stride,
+        scheduler=args.scheduler,
+        n_workers=args.workers,
+        pair_chunk=args.pair_chunk,
     )
     _report_build(result, args.progress_json)
+    return 0
+
+
+def _stage_printer(json_lines: bool) -> Callable[[str], Callable[[int, int, str], None]]:
+    return lambda stage: _progress_printer(json_lines, stage)
+
+
+def _report_change(result: dict[str, Any], progress_json: bool, what: str) -> None:
+    models = result["error_models"]
+    if progress_json:
+        print(json.dumps({"event": "done", "version": models["version"],
+                          "map_version": result["map_version"], "traversal": result["traversal"],
+                          "warnings": (models.get("calibration") or {}).get("warnings", []),
+                          "vocabulary_fit": (result.get("map") or {}).get("vocabulary_fit", {}),
+                          "seconds": result["seconds"]}), flush=True)  # fmt: skip
+        return
+    print(f"{what} {result['traversal']}: map version {result['map_version']}, error models "
+          f"{models['version']} ({len(models['traversals'])} traversals), "
+          f"{result['seconds']['total']} s")  # fmt: skip
+    for t, fit in (result.get("map") or {}).get("vocabulary_fit", {}).items():
+        print(f"{t}: {fit['message']}", file=sys.stderr)
+
+
+def cmd_add_traversal(args: argparse.Namespace) -> int:
+    from app.pipeline.traversals import add_traversal
+
+    result = add_traversal(
+        Path(args.bundle), Path(args.src), args.name, condition=args.condition,
+        nominal_speed=args.nominal_speed, config=_error_model_config(args),
+        self_check=not args.no_self_check, scheduler=args.scheduler, n_workers=args.workers,
+        progress=_stage_printer(args.progress_json),
+    )  # fmt: skip
+    _report_change(result, args.progress_json, "added")
+    return 0
+
+
+def cmd_retire_traversal(args: argparse.Namespace) -> int:
+    from app.pipeline.traversals import retire_traversal
+
+    result = retire_traversal(
+        Path(args.bundle), args.name, config=_error_model_config(args),
+        self_check=not args.no_self_check, scheduler=args.scheduler, n_workers=args.workers,
+        progress=_stage_printer(args.progress_json),
+    )  # fmt: skip
+    _report_change(result, args.progress_json, "retired")
     return 0
 
 
@@ -279,6 +333,16 @@ def _error_model_args(s: argparse.ArgumentParser) -> None:
                    help="record every N-th frame of each query traversal (long traversals)")  # fmt: skip
 
 
+def _batch_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--scheduler", default=os.environ.get("CREDLOC_DASK_SCHEDULER") or None,
+                   metavar="tcp://HOST:PORT",
+                   help="run the batch tasks on this Dask scheduler's workers (they must see "
+                   "the bundle at the same path); default: $CREDLOC_DASK_SCHEDULER, else an "
+                   "embedded LocalCluster")  # fmt: skip
+    s.add_argument("--workers", type=_int_at_least(1), default=None,
+                   help="embedded LocalCluster: worker processes (default: one per core)")  # fmt: skip
+
+
 def _fraction_or_auto(text: str) -> float | None:
     """An argparse type: "auto" (None) or a number in [0, 1]."""
     if text == "auto":
@@ -339,6 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="per-traversal FAISS index: exact flat (default), ivf, hnsw, or auto (flat up to "
         "4096 images per traversal, hnsw above: ~3 ms for 127k images in 9 traversals)",
     )
+    s.add_argument("--keep-vocabulary", action="store_true",
+                   help="keep the vocabulary and PCA: extract and index only traversals without "
+                   "global descriptors from it (the others' indexes and records stay valid)")  # fmt: skip
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_build_map)
 
@@ -347,7 +414,36 @@ def build_parser() -> argparse.ArgumentParser:
     _error_model_args(s)
     s.add_argument("--no-self-check", action="store_true", help="skip leave-one-out calibration")
     s.add_argument("--progress-json", action="store_true", help="progress as JSON lines on stdout")
+    _batch_args(s)
+    s.add_argument("--pair-chunk", type=_int_at_least(1), default=256, metavar="ROWS",
+                   help="query frames per cross-validation task (default 256)")  # fmt: skip
     s.set_defaults(func=cmd_build_error_models)
+
+    s = sub.add_parser("add-traversal", help="add a traversal to a built map: extract it, "
+                       "match its 2L new pairs, refit, publish a new map version")  # fmt: skip
+    s.add_argument("bundle")
+    s.add_argument(
+        "src", help="the traversal's folder: its images and a poses.csv (import csv layout)"
+    )
+    s.add_argument("--name", help="traversal name (default: the folder's name)")
+    s.add_argument("--condition", help="condition label when poses.csv has none")
+    s.add_argument("--nominal-speed", type=_positive_float, default=1.0,
+                   help="m/s for missing timestamps")  # fmt: skip
+    _error_model_args(s)
+    s.add_argument("--no-self-check", action="store_true", help="skip leave-one-out calibration")
+    s.add_argument("--progress-json", action="store_true", help="progress as JSON lines on stdout")
+    _batch_args(s)
+    s.set_defaults(func=cmd_add_traversal)
+
+    s = sub.add_parser("retire-traversal", help="stop serving a traversal: refit without it, "
+                       "publish a new map version (its files stay)")  # fmt: skip
+    s.add_argument("bundle")
+    s.add_argument("name")
+    _error_model_args(s)
+    s.add_argument("--no-self-check", action="store_true", help="skip leave-one-out calibration")
+    s.add_argument("--progress-json", action="store_true", help="progress as JSON lines on stdout")
+    _batch_args(s)
+    s.set_defaults(func=cmd_retire_traversal)
 
     s = sub.add_parser("localize", help="localize one image against a built map")
     s.add_argument("bundle")
@@ -394,6 +490,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if not args.verbose:  # faiss's loader logs which CPU build it tried, at INFO, on import
         logging.getLogger("faiss").setLevel(logging.WARNING)
+        # Dask logs every worker's start and stop at INFO (and an embedded worker that is
+        # slow to stop at WARNING); read when distributed is imported, here and in the
+        # embedded cluster's worker processes
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
@@ -401,6 +501,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except Exception as exc:  # one clear line for expected failures, trace with -v
         from app.domain.errors import CredlocError
+        from app.pipeline.cluster import BatchError
         from app.storage.bundle import BundleError
         from app.storage.features import FeatureFileError
         from app.storage.importers import ImportErrorDetail
@@ -409,7 +510,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         expected = (
             CredlocError | BundleError | ImportErrorDetail | TableError | FeatureFileError
-            | ErrorModelStoreError | OSError | ValueError | KeyError
+            | ErrorModelStoreError | BatchError | OSError | ValueError | KeyError
         )  # fmt: skip
         if isinstance(exc, expected) and not args.verbose:
             message: object = exc

@@ -49,3 +49,17 @@ def limit_blas_threads() -> None:
 
             ThreadpoolController().limit(limits=1, user_api="blas")
             _blas_limited = True
+
+
+def single_threaded() -> None:
+    """One thread for torch, every BLAS and OpenCV in this process (a batch task).
+
+    A batch task gets its parallelism from other tasks (workers, processes, machines);
+    one thread each keeps them from oversubscribing a node's cores and makes a task's
+    arithmetic the same wherever it runs. Idempotent and cheap to call per task.
+    """
+    import cv2
+
+    configure_torch_threads(1)
+    limit_blas_threads()
+    cv2.setNumThreads(1)

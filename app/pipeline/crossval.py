@@ -33,31 +33,47 @@ import numpy.typing as npt
 
 from app.domain.error_model.records import ErrorRecords
 from app.domain.types import LocalizationResult, rotation
-from app.services.localizer import Localizer
+from app.services.localizer import Localizer, LocalizerConfig
+from app.storage.atomic import atomic_write
 from app.storage.bundle import MapBundle
+from app.storage.globals import vocabulary_checksum
 
 log = logging.getLogger("credloc.crossval")
 
 Progress = Callable[[int, int, str], None]
 RUN_FORMAT_VERSION = 1
+RECORDS_KEY_FORMAT = 2  # 2: vocabulary checksum instead of build stamps; traversals in names
 
 
-def records_key(bundle: MapBundle, localizer: Localizer) -> str:
-    """Hash of what changes a localization result (preset, index build, localizer config)."""
-    cfg = asdict(localizer.config)
-    cfg.pop("verify_workers", None)
-    cfg.pop("torch_threads", None)
-    cfg.pop("limits", None)
+def records_key(bundle: MapBundle, config: LocalizerConfig, preset: str | None = None) -> str:
+    """Hash of what changes a localization result besides the two traversals' own data:
+    feature preset, vocabulary (centroids + PCA), index kind, localizer settings.
+
+    A pair's file name adds the fingerprints of its two traversals (:func:`pair_path`),
+    so adding or retiring a traversal leaves every other pair's records valid.
+    """
+    cfg = asdict(config)
+    for name in ("verify_workers", "torch_threads", "limits"):  # how fast, not what
+        cfg.pop(name, None)
+    index = bundle.manifest.stages.get("index", {}).get("signature", {})
     payload = {
-        "preset": localizer.preset.name,
-        "index": bundle.manifest.stages.get("index"),
-        "features": bundle.manifest.stages.get("features"),
+        "preset": preset or bundle.manifest.feature_preset,
+        "vocabulary": vocabulary_checksum(bundle.vocabulary_dir),
+        "index": {k: index.get(k) for k in ("index_kind", "seed")},
         "localizer": cfg,
         "run_format": RUN_FORMAT_VERSION,
+        "key_format": RECORDS_KEY_FORMAT,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[
         :16
     ]
+
+
+def pair_path(cache_dir: Path, bundle: MapBundle, query: str, db: str, stride: int = 1) -> Path:
+    """Where the pair run (query against db alone, every stride-th frame) is cached."""
+    suffix = "" if stride == 1 else f"__s{stride}"
+    both = hashlib.sha256(f"{bundle.fingerprint(query)}:{bundle.fingerprint(db)}".encode())
+    return cache_dir / f"pair__{query}__{db}{suffix}__{both.hexdigest()[:8]}.npz"
 
 
 def ego_error(
@@ -117,16 +133,32 @@ class QueryRun:
         )
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(
-            tmp, format_version=RUN_FORMAT_VERSION, query_traversal=self.query_traversal,
+        """Write atomically (a unique temporary file, then rename): two tasks writing the
+        same run (a retry beside a slow first try) leave one whole file."""
+        arrays = dict(
+            format_version=RUN_FORMAT_VERSION, query_traversal=self.query_traversal,
             query_condition=self.query_condition, database=np.array(self.database), timestamp=self.timestamp,
             true_xy=self.true_xy, true_heading=self.true_heading, status=self.status, fix_xy=self.fix_xy,
             match_traversal=self.match_traversal, match_heading=self.match_heading, n_kpm=self.n_kpm,
             corrupted=self.corrupted,
         )  # fmt: skip
-        tmp.replace(path)
+        atomic_write(path, lambda fh: np.savez(fh, **cast(dict[str, Any], arrays)))
+
+    @classmethod
+    def concat(cls, runs: Sequence[QueryRun]) -> QueryRun:
+        """Runs of consecutive row ranges of one query traversal against one database, joined."""
+        if not runs:
+            raise ValueError("no runs to join")
+        first = runs[0]
+
+        def cat(name: str) -> npt.NDArray[Any]:
+            return np.concatenate([getattr(r, name) for r in runs])
+
+        return cls(
+            first.query_traversal, first.query_condition, first.database, cat("timestamp"),
+            cat("true_xy"), cat("true_heading"), cat("status"), cat("fix_xy"),
+            cat("match_traversal"), cat("match_heading"), cat("n_kpm"), cat("corrupted"),
+        )  # fmt: skip
 
     @classmethod
     def load(cls, path: Path) -> QueryRun:
@@ -195,12 +227,13 @@ def pair_run(
 
     ``stride`` > 1 localizes every stride-th query frame only: on long traversals
     consecutive frames ~1 m apart give nearly the same error, so a stride of 2-3
-    keeps the records' distribution and divides the matching time.
+    keeps the records' distribution and divides the matching time. The batch build
+    computes the same runs as cluster tasks (``app/pipeline/pairs.py``) into the same
+    files.
     """
     if stride < 1:
         raise ValueError(f"pair stride must be >= 1, got {stride}")
-    suffix = "" if stride == 1 else f"__s{stride}"
-    path = cache_dir / f"pair__{query}__{db}{suffix}.npz"
+    path = pair_path(cache_dir, localizer.bundle, query, db, stride)
     if path.is_file():
         return QueryRun.load(path)
     rows = np.arange(0, len(localizer.bundle.table(query)), stride)
@@ -210,45 +243,31 @@ def pair_run(
     return run
 
 
-def _pair_runs(
-    localizer: Localizer,
-    traversals: Sequence[str],
-    cache_dir: Path,
-    progress: Progress | None,
-    workers: int,
-    stride: int,
-) -> dict[str, list[QueryRun]]:
-    """The pair run of every ordered pair (q, m), q != m, grouped by query traversal."""
-    pairs = [(q, m) for q in traversals for m in traversals if q != m]
-    runs: dict[str, list[QueryRun]] = {q: [] for q in traversals}
-    for k, (q, m) in enumerate(pairs):
-        runs[q].append(pair_run(localizer, cache_dir, q, m, workers, stride))
-        if progress is not None:
-            progress(k + 1, len(pairs), f"{q} -> {m}")
-    return runs
-
-
 def traversal_conditions(bundle: MapBundle) -> dict[str, str]:
     """Every traversal's condition label, as records carry it."""
     return {t: bundle.info(t).condition for t in bundle.traversal_names()}
 
 
 def collect_records(
-    localizer: Localizer,
+    bundle: MapBundle,
     traversals: Sequence[str],
-    cache_dir: Path,
+    pair: Callable[[str, str], QueryRun],
     source: str = "pairs",
     progress: Progress | None = None,
-    workers: int = 2,
-    stride: int = 1,
 ) -> ErrorRecords:
-    """Cross-validation records among ``traversals`` from the (cached) pair runs.
+    """Cross-validation records among ``traversals`` from their pair runs.
 
-    ``source`` "pairs": every ordered pair (q, m), q != m; "winners": per query
-    traversal q, each frame's winner among its pair runs against all the others.
+    ``pair(q, m)`` gives the run of q against m (cached, or computed). ``source``
+    "pairs": every ordered pair (q, m), q != m; "winners": per query traversal q,
+    each frame's winner among its pair runs against all the others.
     """
-    runs = _pair_runs(localizer, traversals, cache_dir, progress, workers, stride)
-    conditions = traversal_conditions(localizer.bundle)
+    pairs = [(q, m) for q in traversals for m in traversals if q != m]
+    runs: dict[str, list[QueryRun]] = {q: [] for q in traversals}
+    for k, (q, m) in enumerate(pairs):
+        runs[q].append(pair(q, m))
+        if progress is not None:
+            progress(k + 1, len(pairs), f"{q} -> {m}")
+    conditions = traversal_conditions(bundle)
     if source == "winners":
         return ErrorRecords.concat(
             [winner_run(r).to_records(conditions) for r in runs.values() if r]

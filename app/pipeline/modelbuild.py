@@ -30,30 +30,39 @@ from app.domain.error_model.evaluate import score_records
 from app.domain.error_model.fit import fit_error_models, fit_traversal, resolved
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
+from app.domain.threads import single_threaded
+from app.pipeline.cluster import BatchCluster, Progress, Task, batch_cluster, task_key
 from app.pipeline.crossval import (
-    Progress,
+    QueryRun,
     collect_records,
+    pair_path,
     pair_run,
     query_run,
     records_key,
     traversal_conditions,
     winner_run,
 )
+from app.pipeline.pairs import PAIR_CHUNK_ROWS, compute_pairs
 from app.services.localizer import Localizer, LocalizerConfig
 from app.services.served_models import KINDS, ErrorModelSet
-from app.storage.atomic import atomic_write_json
+from app.storage.atomic import atomic_write, atomic_write_json
 from app.storage.bundle import MapBundle, open_bundle
+from app.storage.map_versions import record_map_version
 from app.storage.model_versions import ErrorModelStore
 
 log = logging.getLogger("credloc.modelbuild")
 
 
 # -- condition classifier -------------------------------------------------------------
+def condition_path(bundle: MapBundle, traversal: str, cache_dir: Path) -> Path:
+    return cache_dir / "condition" / f"{traversal}__{bundle.fingerprint(traversal)[:8]}.npy"
+
+
 def condition_statistics(
     bundle: MapBundle, traversal: str, cache_dir: Path
 ) -> npt.NDArray[np.float64]:
     """image_statistics of every image of a traversal (cached; they depend on pixels only)."""
-    path = cache_dir / "condition" / f"{traversal}.npy"
+    path = condition_path(bundle, traversal, cache_dir)
     if path.is_file():
         return np.load(path)
     stats = np.array(
@@ -67,9 +76,28 @@ def condition_statistics(
             for i in range(len(bundle.table(traversal)))
         ]
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.save(path, stats)
+    atomic_write(path, lambda fh: np.save(fh, stats))
     return stats
+
+
+def condition_task(bundle_root: str, traversal: str, cache_dir: str) -> int:
+    """Task: cache one traversal's condition statistics; returns its image count."""
+    single_threaded()
+    return len(condition_statistics(open_bundle(bundle_root), traversal, Path(cache_dir)))
+
+
+def condition_tasks(bundle: MapBundle, traversals: Sequence[str], cache_dir: Path) -> list[Task]:
+    """Tasks for the traversals whose condition statistics are not cached yet."""
+    return [
+        Task(
+            task_key("condition", bundle.root.resolve(), condition_path(bundle, t, cache_dir)),
+            condition_task,
+            (str(bundle.root), t, str(cache_dir)),
+            f"condition {t}",
+        )  # fmt: skip
+        for t in traversals
+        if not condition_path(bundle, t, cache_dir).is_file()
+    ]
 
 
 def fit_condition_classifier(
@@ -87,32 +115,55 @@ def fit_condition_classifier(
 # -- held-out evaluation ----------------------------------------------------------------
 @dataclass
 class Workspace:
-    """What the cross-validation of one bundle shares: localizer, caches, conditions."""
+    """What the cross-validation of one bundle shares: caches, conditions, a localizer.
+
+    The localizer (every traversal of ``traversals`` loaded) is only built when a run
+    is not cached yet; a build computes its pair runs as cluster tasks first.
+    """
 
     bundle: MapBundle
-    localizer: Localizer
     cache_dir: Path
+    traversals: list[str]
     workers: int = 2
     stride: int = 1  # pair records (and self-check runs) use every stride-th query frame
+    _localizer: Localizer | None = None
 
     @classmethod
     def open(
         cls, bundle: MapBundle, traversals: Sequence[str], workers: int = 2, stride: int = 1
     ) -> Workspace:
-        loc = Localizer.from_bundle(bundle, traversals=list(traversals), config=LocalizerConfig())
-        return cls(bundle, loc, bundle.records_dir / records_key(bundle, loc), workers, stride)
+        key = records_key(bundle, LocalizerConfig())
+        return cls(bundle, bundle.records_dir / key, list(traversals), workers, stride)
+
+    @property
+    def localizer(self) -> Localizer:
+        if self._localizer is None:
+            self._localizer = Localizer.from_bundle(
+                self.bundle, traversals=self.traversals, config=LocalizerConfig()
+            )
+        return self._localizer
+
+    @property
+    def key(self) -> str:
+        return self.cache_dir.name
 
     @property
     def conditions(self) -> dict[str, str]:
         return traversal_conditions(self.bundle)
 
+    def pair(self, query: str, db: str, stride: int | None = None) -> QueryRun:
+        """The pair run of query against db alone: from the cache, else matched here."""
+        stride = self.stride if stride is None else stride
+        path = pair_path(self.cache_dir, self.bundle, query, db, stride)
+        if path.is_file():
+            return QueryRun.load(path)
+        return pair_run(self.localizer, self.cache_dir, query, db, self.workers, stride)
+
     def pair_records(
         self, traversals: Sequence[str], progress: Progress | None = None, source: str = "pairs"
     ) -> ErrorRecords:
         """Cross-validation records among ``traversals``: every pair, or each frame's winner."""
-        return collect_records(
-            self.localizer, traversals, self.cache_dir, source, progress, self.workers, self.stride
-        )
+        return collect_records(self.bundle, traversals, self.pair, source, progress)
 
     def heldout_records(
         self,
@@ -127,10 +178,7 @@ class Workspace:
         the (cached) pair runs of ``query`` against each database traversal instead of
         matching again (``crossval.winner_run``), as the winner records are built."""
         if from_pairs and corrupt is None:
-            run = winner_run([
-                pair_run(self.localizer, self.cache_dir, query, m, self.workers, stride)
-                for m in database
-            ])  # fmt: skip
+            run = winner_run([self.pair(query, m, stride) for m in database])
         else:
             run = query_run(
                 self.localizer, self.cache_dir, query, database, corrupt, self.workers, stride
@@ -276,6 +324,23 @@ def write_calibration_artifacts(
 
 
 # -- building a version -------------------------------------------------------------------
+def cross_validate(
+    ws: Workspace,
+    database: Sequence[str],
+    cluster: BatchCluster,
+    progress: Progress | None = None,
+    chunk_rows: int = PAIR_CHUNK_ROWS,
+) -> dict[str, int]:
+    """Every pair run among ``database`` and their condition statistics, on disk.
+
+    Only what is not cached runs, as tasks on ``cluster`` (``app/pipeline/pairs.py``).
+    """
+    pairs = [(q, m) for q in database for m in database if q != m]
+    extra = condition_tasks(ws.bundle, database, ws.cache_dir)
+    return compute_pairs(cluster, ws.bundle, pairs, ws.cache_dir, ws.key, stride=ws.stride,
+                         progress=progress, extra=extra, chunk_rows=chunk_rows)  # fmt: skip
+
+
 def build_error_models(
     bundle_root: Path,
     config: ErrorModelConfig | None = None,
@@ -283,43 +348,83 @@ def build_error_models(
     self_check: bool = True,
     make_current: bool = True,
     pair_stride: int = 1,
+    *,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    cluster: BatchCluster | None = None,
+    pair_chunk: int = PAIR_CHUNK_ROWS,
 ) -> dict[str, Any]:
     """Cross-validate, fit, self-check and commit a new error-model version.
 
     ``pair_stride`` > 1 records every stride-th frame of each query traversal (for
-    long traversals; the self-check then uses the same stride).
+    long traversals; the self-check then uses the same stride). The pair runs are
+    computed as tasks on ``cluster``, or on the Dask ``scheduler`` given, or on an
+    embedded LocalCluster of ``n_workers`` (default: one per core). The version is
+    fitted on, and published with, the map version of the bundle's database
+    traversals (``app/storage/map_versions.py``).
     """
-    t0 = time.perf_counter()
     bundle = open_bundle(bundle_root, require=("features", "index"))
+    store = ErrorModelStore(bundle.error_models_dir)
+    with store.writer_lock():
+        if cluster is None:
+            with batch_cluster(scheduler, n_workers) as own:
+                return commit_models(bundle, config, progress, self_check, make_current,
+                                     pair_stride, own, pair_chunk)  # fmt: skip
+        return commit_models(bundle, config, progress, self_check, make_current, pair_stride,
+                             cluster, pair_chunk)  # fmt: skip
+
+
+def commit_models(
+    bundle: MapBundle,
+    config: ErrorModelConfig | None,
+    progress: Progress | None,
+    self_check: bool,
+    make_current: bool,
+    pair_stride: int,
+    cluster: BatchCluster,
+    pair_chunk: int = PAIR_CHUNK_ROWS,
+    change: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """:func:`build_error_models` for a caller that holds the store's writer lock (an
+    add or retire runs its map change and this under one lock). ``change`` says what
+    the new map version changed, for its record."""
+    t0 = time.perf_counter()
     database = bundle.traversal_names("database")
     if len(database) < 2:
         raise ValueError("error models need at least two database traversals")
     config = config or ErrorModelConfig()
     store = ErrorModelStore(bundle.error_models_dir)
-    with store.writer_lock():
-        store.clean_staging()
-        ws = Workspace.open(bundle, database, stride=pair_stride)
-        records = ws.pair_records(database, progress, config.records)
-        models = fit_models(records, config, database, fitted_at=_now())
-        clf = fit_condition_classifier(bundle, database, ws.cache_dir)
-        check = _self_check(ws, database, config) if self_check and len(database) >= 3 else {}
-        version, staging = store.stage()
-        for t, m in models.items():
-            (staging / f"{t}.json").write_text(m.to_json())
-        atomic_write_json(staging / "condition.json", clf.to_dict())
-        if check:
-            write_calibration_artifacts(
-                check, staging, title=f"{bundle.manifest.name}: leave one traversal out"
-            )
-        meta = _meta(bundle, ws, records, models, config, check, time.perf_counter() - t0)
-        store.commit(
-            version,
-            staging,
-            meta,
-            validate=lambda p: _validate(store, p.name),
-            make_current=make_current,
+    store.clean_staging()
+    ws = Workspace.open(bundle, database, stride=pair_stride)
+    batch = cross_validate(ws, database, cluster, progress, pair_chunk)
+    records = ws.pair_records(database, None, config.records)
+    models = fit_models(records, config, database, fitted_at=_now())
+    clf = fit_condition_classifier(bundle, database, ws.cache_dir)
+    check = _self_check(ws, database, config) if self_check and len(database) >= 3 else {}
+    version, staging = store.stage()
+    for t, m in models.items():
+        (staging / f"{t}.json").write_text(m.to_json())
+    atomic_write_json(staging / "condition.json", clf.to_dict())
+    if check:
+        write_calibration_artifacts(
+            check, staging, title=f"{bundle.manifest.name}: leave one traversal out"
         )
+    map_version = record_map_version(bundle, _served_map_version(store), change)
+    meta = _meta(bundle, ws, records, models, config, check, time.perf_counter() - t0)
+    meta.update(map_version=map_version.version, batch=batch)
+    store.commit(
+        version,
+        staging,
+        meta,
+        validate=lambda p: _validate(store, p.name),
+        make_current=make_current,
+    )
     return {"version": version, **meta}
+
+
+def _served_map_version(store: ErrorModelStore) -> str | None:
+    current = store.current()
+    return store.meta(current).get("map_version") if current else None
 
 
 def _self_check(ws: Workspace, database: Sequence[str], config: ErrorModelConfig) -> dict[str, Any]:

@@ -19,6 +19,7 @@ killed process never leaves a half-written manifest or table.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from collections.abc import Iterable, Iterator
@@ -33,7 +34,10 @@ from app.storage.tables import TraversalTable
 BUNDLE_FORMAT = "credloc-map-bundle"
 BUNDLE_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
-ROLES = ("database", "query")
+#: database: served and cross-validated; query: held out (evaluations); pending: being
+#: added by add-traversal, not served yet; retired: no longer served (its files stay for
+#: the map versions that still name it)
+ROLES = ("database", "query", "pending", "retired")
 
 
 class BundleError(Exception):
@@ -56,7 +60,7 @@ class BundleFormatError(BundleError):
 class TraversalInfo:
     name: str
     condition: str
-    role: str  # "database" | "query"
+    role: str  # one of ROLES
     n_images: int
 
 
@@ -128,6 +132,7 @@ class MapBundle:
         self.root = Path(root)
         self.manifest = manifest
         self._tables: dict[str, TraversalTable] = {}
+        self._fingerprints: dict[str, str] = {}
 
     # -- creation -------------------------------------------------------------------
     @classmethod
@@ -184,6 +189,16 @@ class MapBundle:
         self._tables[table.name] = table
         self.save_manifest()
 
+    def set_role(self, name: str, role: str) -> None:
+        """Change a traversal's role (add-traversal publishes, retire-traversal retires)."""
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+        self.info(name)
+        travs = tuple(
+            replace(t, role=role) if t.name == name else t for t in self.manifest.traversals
+        )
+        self.update_manifest(traversals=travs)
+
     def save_manifest(self) -> None:
         atomic_write_json(self.root / MANIFEST, self.manifest.to_dict())
 
@@ -213,6 +228,14 @@ class MapBundle:
                 self.traversal_dir(name) / "images.csv", name=name, role_condition=info.condition
             )
         return self._tables[name]
+
+    def fingerprint(self, name: str) -> str:
+        """16 hex digits of the traversal's image table: what its derived files depend on
+        besides the build settings (a traversal re-imported under its name changes it)."""
+        if name not in self._fingerprints:
+            data = (self.traversal_dir(name) / "images.csv").read_bytes()
+            self._fingerprints[name] = hashlib.sha256(data).hexdigest()[:16]
+        return self._fingerprints[name]
 
     def tables(self, names: Iterable[str] | None = None) -> Iterator[TraversalTable]:
         for n in self.traversal_names() if names is None else names:
@@ -278,11 +301,12 @@ def open_bundle(root: str | Path, require: Iterable[str] = ()) -> MapBundle:
 
 
 def _check_stage(bundle: MapBundle, stage: str) -> None:
+    built = [t.name for t in bundle.manifest.traversals if t.role != "pending"]
     if stage == "features":
-        needed = [bundle.features_path(t) for t in bundle.traversal_names()]
+        needed = [bundle.features_path(t) for t in built]
     elif stage == "index":
-        needed = [bundle.global_path(t) for t in bundle.traversal_names()]
-        needed += [bundle.index_path(t) for t in bundle.traversal_names()]
+        needed = [bundle.global_path(t) for t in built]
+        needed += [bundle.index_path(t) for t in built]
         needed.append(bundle.vocabulary_dir / "vocabulary.json")
     else:
         raise ValueError(f"unknown bundle stage {stage!r}")

@@ -166,3 +166,16 @@ class RawVladCache:
 def vocabulary_id(centroids: npt.NDArray[np.floating]) -> str:
     """Stable id of a set of centroids (sha256 of their float32 bytes, 16 hex digits)."""
     return hashlib.sha256(np.ascontiguousarray(centroids, np.float32).tobytes()).hexdigest()[:16]
+
+
+def vocabulary_checksum(directory: str | Path) -> str | None:
+    """The sha256 the vocabulary's JSON records for its arrays (None: no vocabulary yet).
+
+    It changes exactly when the centroids or the PCA do, so what was computed with a
+    vocabulary (global descriptors, cross-validation records) can be keyed by it.
+    """
+    try:
+        meta = json.loads((Path(directory) / VOCABULARY_JSON).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    return str(meta["sha256"]) if isinstance(meta, dict) and meta.get("sha256") else None

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.pipeline.crossval import QueryRun, pair_run, winner_run
+from app.pipeline.crossval import QueryRun, pair_path, pair_run, winner_run
 from app.pipeline.modelbuild import Workspace, build_error_models, self_check_warnings
 from app.services.served_models import load_current
 from app.storage.bundle import open_bundle
@@ -47,7 +47,7 @@ def test_a_strided_pair_run_keeps_every_nth_frame_aligned_with_its_table(tiny: P
     assert len(half.status) == len(range(0, len(table), 2))
     np.testing.assert_array_equal(half.timestamp, table.timestamp[::2])
     np.testing.assert_array_equal(half.true_xy, full.true_xy[::2])
-    assert (ws.cache_dir / f"pair__{db[0]}__{db[1]}__s2.npz").is_file()
+    assert pair_path(ws.cache_dir, bundle, db[0], db[1], 2).is_file()
     with pytest.raises(ValueError, match="stride"):
         pair_run(ws.localizer, ws.cache_dir, db[0], db[1], stride=0)
 
