@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -481,7 +482,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _die_with_parent() -> None:
+    """A job's child (CREDLOC_DIE_WITH_PARENT=1) is killed with the replica that started it:
+    a replica's death must not leave a map change running that nobody reports on."""
+    import ctypes
+    import signal
+
+    parent = os.getppid()
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the call: follow it now
+        os._exit(1)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    if os.environ.pop("CREDLOC_DIE_WITH_PARENT", None) == "1":
+        _die_with_parent()
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,

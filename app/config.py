@@ -61,6 +61,13 @@ class Settings(BaseSettings):
     session_store: str = Field("memory", description="'memory' or a redis:// URL")
     admin_token: SecretStr | None = None
     error_model_version: str | None = Field(None, description="None: the bundle's CURRENT")
+    dask_scheduler: str | None = Field(
+        None, description="tcp://HOST:PORT: admin jobs run their batch work on this Dask "
+        "cluster (workers must see the map at the same path); None: an embedded LocalCluster",
+    )  # fmt: skip
+    import_root: Path | None = Field(
+        None, description="folder POST /v1/admin/traversals may import from (None: disabled)"
+    )
     log_level: str = "info"
     limits: LimitSettings = LimitSettings()
     localizer: LocalizerSettings = LocalizerSettings()

@@ -18,9 +18,10 @@ from app.api.uploads import BodyLimitMiddleware
 from app.config import Settings, get_settings
 from app.domain.imageio import ImageLimits
 from app.services.localizer import LocalizerConfig
-from app.services.rebuild import RebuildManager, cli_command
+from app.services.rebuild import JobManager, cli_command, map_scope
 from app.services.runtime import MapRuntime
 from app.services.sessions import SessionDefaults, SessionService
+from app.storage.jobs import make_job_store
 from app.storage.sessions import make_session_store
 
 log = logging.getLogger("credloc")
@@ -43,8 +44,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.sessions = SessionService(store, session_defaults(settings))
         runtime = await run_in_threadpool(load_runtime, settings)
         app.state.runtime = runtime
-        app.state.rebuilds = RebuildManager(
-            lambda: cli_command(runtime.bundle.root),
+        jobs = make_job_store(settings.session_store)
+        manifest = runtime.bundle.manifest
+        app.state.jobs = JobManager(
+            jobs,
+            map_scope(manifest.name, manifest.created_at),
+            cli_command(runtime.root, settings.dask_scheduler),
             lambda result: runtime.adopt_rebuild(result.get("version")),
         )
         try:
@@ -52,6 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             app.state.runtime = None
             runtime.close()
+            jobs.close()
             store.close()
 
     app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan)

@@ -177,3 +177,20 @@ def sim_tiny_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
     build_map(out, progress=False)
     build_error_models(out, self_check=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def sim_tiny_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One more drive of the ``tiny`` world (``sunny_2``) as a folder of the ``import csv``
+    layout: what an operator hands to ``credloc add-traversal``."""
+    from dataclasses import replace
+
+    from app.sim.presets import SIM_PRESETS, simulate_bundle
+    from app.sim.traversal import TraversalSpec
+    from tests.helpers import export_traversal
+
+    tiny = SIM_PRESETS["tiny"]
+    plus = replace(tiny, traversals=tiny.traversals + (TraversalSpec("sunny_2", "sunny"),))
+    sim = tmp_path_factory.mktemp("simtinyplus") / "tiny_plus"
+    simulate_bundle(plus, sim, seed=0, progress=False, workers=1)
+    return export_traversal(sim, "sunny_2", tmp_path_factory.mktemp("drive") / "sunny_2")

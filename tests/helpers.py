@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
 import struct
 import zlib
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -25,3 +27,19 @@ def png_declaring(width: int, height: int) -> bytes:
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
     idat = zlib.compress(b"\x00" * 64)
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def export_traversal(bundle_dir: Path, name: str, out: Path) -> Path:
+    """A bundle's traversal as a folder of the ``import csv`` layout: images + poses.csv."""
+    from app.storage.bundle import open_bundle
+
+    bundle = open_bundle(bundle_dir)
+    table = bundle.table(name)
+    out.mkdir(parents=True)
+    rows = ["image,image_id,x,y,heading,timestamp,condition"]
+    for i in range(len(table)):
+        shutil.copy(bundle.image_path(name, i), out / str(table.file[i]))
+        rows.append(f"{table.file[i]},{table.image_id[i]},{float(table.x[i])!r},{float(table.y[i])!r},"
+                    f"{float(table.heading[i])!r},{float(table.timestamp[i])!r},{table.condition}")  # fmt: skip
+    (out / "poses.csv").write_text("\n".join(rows) + "\n")
+    return out

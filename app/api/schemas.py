@@ -184,3 +184,85 @@ class SessionOut(BaseModel):
     n_frames: int
     last_timestamp: float | None
     last: dict[str, Any] | None = None
+
+
+# -- admin: background jobs and map versions ------------------------------------------
+TRAVERSAL_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # = app.pipeline.traversals.TRAVERSAL_NAME
+
+
+class ErrorDetail(BaseModel):
+    code: str
+    message: str
+    detail: Any = None
+
+
+class ErrorOut(BaseModel):
+    """Every error reply: ``{"error": {"code", "message", "detail"}}``."""
+
+    error: ErrorDetail
+
+
+class JobProgress(BaseModel):
+    stage: str | None = Field(None, description="e.g. cross-validation")
+    done: int | None = Field(None, description="tasks finished (cached ones included)")
+    total: int | None = None
+    item: str | None = Field(None, description="the task that just finished")
+
+
+class JobOut(BaseModel):
+    """A background job (any replica's), as kept in the shared job store."""
+
+    id: str
+    kind: Literal["error-models", "add-traversal", "retire-traversal"]
+    params: dict[str, Any] = Field(description="add-traversal: src, name; retire-traversal: name")
+    state: Literal["queued", "running", "succeeded", "failed"]
+    replica: str = Field(description="host:pid of the replica running it")
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    heartbeat_at: float | None = Field(description="last lease renewal (every 2 s while running)")
+    progress: JobProgress
+    result: dict[str, Any] | None = Field(
+        description="on success: version, map_version, served_here, warnings (and for a "
+        "traversal change its vocabulary_fit and seconds per stage)"
+    )
+    error: str | None
+    log_tail: list[str]
+    pid: int | None = Field(None, description="the job's child process on its replica")
+
+
+class JobAccepted(BaseModel):
+    job_id: str
+    kind: str
+    state: str
+    status_url: str
+
+
+class JobList(BaseModel):
+    jobs: list[JobOut] = Field(description="newest first, every replica's")
+
+
+class TraversalAddIn(BaseModel):
+    """A traversal to add: a folder under ``CREDLOC_IMPORT_ROOT`` in the ``import csv``
+    layout (its images and a ``poses.csv``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    src: str = Field(min_length=1, max_length=1024,
+                     description="folder relative to CREDLOC_IMPORT_ROOT, e.g. 'drive-0412'")  # fmt: skip
+    name: str | None = Field(None, pattern=TRAVERSAL_NAME,
+                             description="traversal name (default: the folder's name)")  # fmt: skip
+
+
+class MapVersionOut(BaseModel):
+    version: str = Field(description="m + 12 hex digits of the content: same map, same name")
+    traversals: list[str]
+    created_at: str
+    parent: str | None
+    change: dict[str, Any] = Field(description="{kind: build|add|retire|legacy, traversal?}")
+    error_model_versions: list[str] = Field(description="error-model versions fitted on it")
+
+
+class MapVersionList(BaseModel):
+    current: str | None = Field(description="the map version CURRENT's error models name")
+    served: str | None = Field(description="the map version this replica serves")
+    versions: list[MapVersionOut] = Field(description="newest first")

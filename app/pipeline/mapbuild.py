@@ -49,6 +49,7 @@ from app.storage.globals import (
     save_global_descriptors,
     save_index,
     save_vocabulary,
+    vocabulary_checksum,
     vocabulary_id,
 )
 
@@ -143,6 +144,7 @@ def build_map(
     torch_threads: int | None = None,
     limits: ImageLimits | None = None,
     extractor: LocalFeatures | None = None,
+    keep_vocabulary: bool = False,
 ) -> dict[str, Any]:
     """Build (or finish building) a map bundle's features and indexes.
 
@@ -160,6 +162,12 @@ def build_map(
         Recompute the index stage even when a matching one is recorded.
     extractor
         Use this extractor instead of the preset's (tests count calls with it).
+    keep_vocabulary
+        Keep the bundle's vocabulary and PCA (even if the database traversals changed):
+        only traversals without global descriptors from it are extracted and indexed,
+        and the others' descriptors, indexes and cross-validation records stay valid.
+        The summary's ``vocabulary_fit`` says, per new traversal, how well the kept
+        vocabulary describes it (:func:`vocabulary_fit`).
 
     Returns
     -------
@@ -174,11 +182,13 @@ def build_map(
     if bundle.manifest.feature_preset != p.name:
         bundle.update_manifest(feature_preset=p.name)
     run = _Build(bundle, p, settings or IndexSettings(), progress, extractor, device, limits)
+    if keep_vocabulary:
+        from app.pipeline.incremental import build_keeping_vocabulary
+
+        return build_keeping_vocabulary(run, t0)
     centroids = dense_centroids(run, rebuild_index) if run.dense else None
     counts = extract_features(run, centroids)
-    bundle.set_stage("features", {"preset": p.name, "n_images": _n_images(bundle),
-                                  "bytes_per_image": _bytes_per_image(bundle)["features"],
-                                  "completed_at": _now()})  # fmt: skip
+    _record_features(run)
     index_ran = build_index_stage(run, centroids, rebuild_index)
     return {
         "preset": p.name,
@@ -190,6 +200,12 @@ def build_map(
     }
 
 
+def _record_features(run: _Build) -> None:
+    run.bundle.set_stage("features", {"preset": run.preset.name, "n_images": _n_images(run.bundle),
+                                      "bytes_per_image": _bytes_per_image(run.bundle)["features"],
+                                      "completed_at": _now()})  # fmt: skip
+
+
 # -- local features (and dense VLADs) ---------------------------------------------------
 def _cache(run: _Build, traversal: str, centroids: np.ndarray) -> RawVladCache:
     path = run.bundle.traversal_dir(traversal) / RawVladCache.FILE
@@ -197,8 +213,11 @@ def _cache(run: _Build, traversal: str, centroids: np.ndarray) -> RawVladCache:
     return RawVladCache(path, n, dim, vocabulary_id(centroids))
 
 
-def extract_features(run: _Build, centroids: np.ndarray | None) -> dict[str, tuple[int, int]]:
-    """Fill features.h5 (and the dense-VLAD cache); {traversal: (extracted, skipped)}."""
+def extract_features(
+    run: _Build, centroids: np.ndarray | None, raw_for: set[str] | None = None
+) -> dict[str, tuple[int, int]]:
+    """Fill features.h5 (and the dense-VLAD cache of the traversals in ``raw_for``, default
+    all); {traversal: (extracted, skipped)}."""
     todo: dict[str, tuple[set[int], set[int]]] = {}
     for t in run.bundle.traversal_names():
         path = run.bundle.features_path(t)
@@ -206,7 +225,7 @@ def extract_features(run: _Build, centroids: np.ndarray | None) -> dict[str, tup
         ids = [str(i) for i in run.bundle.table(t).image_id]
         sparse = {i for i, image_id in enumerate(ids) if image_id not in done}
         raw: set[int] = set()
-        if centroids is not None:
+        if centroids is not None and (raw_for is None or t in raw_for):
             with _cache(run, t, centroids) as cache:
                 raw = set(np.flatnonzero(~cache.done()).tolist())
         todo[t] = (sparse, raw)
@@ -365,7 +384,11 @@ def build_index_stage(run: _Build, centroids: np.ndarray | None, force: bool = F
             bundle.index_path(t), build_index(vecs, run.settings.index_kind, seed=run.settings.seed)
         )
     save_vocabulary(bundle.vocabulary_dir, vocab)  # last: its presence means the index is whole
-    bundle.set_stage("index", {"signature": signature, "dim": vocab.dim, "completed_at": _now()})
+    vsha = vocabulary_checksum(bundle.vocabulary_dir)
+    built = {t: {"vocabulary": vsha, "fingerprint": bundle.fingerprint(t)}
+             for t in bundle.traversal_names()}  # fmt: skip
+    bundle.set_stage("index", {"signature": signature, "dim": vocab.dim, "traversals": built,
+                               "completed_at": _now()})  # fmt: skip
     return True
 
 

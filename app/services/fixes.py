@@ -40,6 +40,7 @@ class Located:
     condition_probabilities: dict[str, float]
     error_model_version: str | None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    map_version: str | None = None
 
     def measurement(self, timestamp: float, kind: str = "gaussian") -> Measurement | None:
         """The filter's input: Gaussian error from the Gaussian model, mixture from the GMM;
@@ -57,15 +58,26 @@ class Located:
 
 
 class FixService:
+    """One served version: the map version's localizer with the error models fitted on it.
+
+    A replica swaps a whole FixService (never its parts), so a request that took one
+    finishes on that map and those models, whatever is published meanwhile.
+    """
+
     def __init__(
-        self, localizer: Localizer, models: ErrorModelSet | None, limits: ImageLimits
+        self,
+        localizer: Localizer,
+        models: ErrorModelSet | None,
+        limits: ImageLimits,
+        map_version: str | None = None,
     ) -> None:
         self.localizer = localizer
         self.models = models
         self.limits = limits
+        self.map_version = map_version
 
     def with_models(self, models: ErrorModelSet) -> FixService:
-        return FixService(self.localizer, models, self.limits)
+        return FixService(self.localizer, models, self.limits, self.map_version)
 
     def locate(
         self,
@@ -103,7 +115,7 @@ class FixService:
                 raise InvalidInput(str(exc)) from exc
         timings = {**result.timings_ms, "uncertainty": round((time.perf_counter() - t) * 1000.0, 3)}
         timings["total"] = round((time.perf_counter() - t0) * 1000.0, 3)
-        return Located(result, g, m, condition, probs, models.version, timings)
+        return Located(result, g, m, condition, probs, models.version, timings, self.map_version)
 
 
 def _apply_heading_hint(result: LocalizationResult, hint: float, floor: int) -> LocalizationResult:
@@ -148,6 +160,7 @@ def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:
     out = result_to_dict(loc.result)
     out["timings_ms"] = loc.timings_ms
     out["error_model_version"] = loc.error_model_version
+    out["map_version"] = loc.map_version
     out["condition"] = {"estimated": loc.condition, "probabilities": loc.condition_probabilities}
     g, m = loc.gaussian, loc.gmm
     if g is None:

@@ -1,10 +1,14 @@
-"""What a running service holds: the map, the localizer and the served error models.
+"""What a running service holds: the served version of the map and its error models.
 
-Everything heavy is built once, at start-up. The error models can be swapped while
-serving: :meth:`MapRuntime.reload_error_models` loads a version completely before
-replacing one reference, so a request sees either the old set or the new one. Other
-replicas notice a new ``CURRENT`` through :meth:`maybe_follow_current` (a cheap stat,
-at most every few seconds).
+A served version is one :class:`FixService`: the localizer of one **map version**
+(its traversals, indexes and features) with the error-model version fitted on it.
+The error models' ``CURRENT`` names both (every error-model version records its map
+version, ``app/storage/map_versions.py``), and a replica swaps them together: it loads
+the new version completely, then replaces one reference, so a request that started
+on the old version finishes on it and no request ever pairs new models with an old
+map. Other replicas notice a new ``CURRENT`` through :meth:`maybe_follow_current` (a
+cheap stat, at most every few seconds); a new map version is loaded in a background
+thread while the old one keeps serving.
 """
 
 from __future__ import annotations
@@ -21,20 +25,31 @@ from app.services.fixes import FixService
 from app.services.localizer import Localizer, LocalizerConfig
 from app.services.served_models import ErrorModelSet, load_current
 from app.storage.bundle import MapBundle, open_bundle
+from app.storage.map_versions import MapVersion, legacy_map_version, load_map_version
 from app.storage.model_versions import ErrorModelStore
 
 log = logging.getLogger("credloc.runtime")
 
 
+def map_version_of(bundle: MapBundle, models: ErrorModelSet | None) -> MapVersion:
+    """The map version ``models`` were fitted on (the bundle's database traversals for
+    versions from before map versions, or when there are no models yet)."""
+    name = models.meta.get("map_version") if models is not None else None
+    return load_map_version(bundle, name) if name else legacy_map_version(bundle)
+
+
 @dataclass
 class MapRuntime:
-    bundle: MapBundle
+    root: Path
     locate: FixService
+    localizer_config: LocalizerConfig = field(default_factory=LocalizerConfig)
+    limits: ImageLimits = field(default_factory=ImageLimits)
     pinned_version: str | None = None
     follow_interval_s: float = 5.0
     _marker: float | None = None
     _checked: float = 0.0
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _following: threading.Thread | None = None
 
     @classmethod
     def load(
@@ -44,39 +59,51 @@ class MapRuntime:
         limits: ImageLimits | None = None,
         version: str | None = None,
     ) -> MapRuntime:
-        bundle = open_bundle(map_dir, require=("features", "index"))
-        localizer = Localizer.from_bundle(bundle, config=localizer_config or LocalizerConfig())
-        models = load_current(bundle, version)
-        if models is None:
-            log.warning("map %s has no error models yet: /v1/localize answers 503", bundle.root)
-        rt = cls(
-            bundle,
-            FixService(localizer, models, limits or ImageLimits()),
-            pinned_version=version,
-        )
-        rt._marker = rt.store.current_marker_mtime()
-        log.info("map %s: %d traversals, error models %s", bundle.manifest.name,
-                 len(localizer.traversals), models.version if models else None)  # fmt: skip
+        config, limits = localizer_config or LocalizerConfig(), limits or ImageLimits()
+        store = ErrorModelStore(open_bundle(map_dir).error_models_dir)
+        marker = store.current_marker_mtime()
+        served = _load_served(map_dir, version, config, limits)
+        if served.models is None:
+            log.warning("map %s has no error models yet: /v1/localize answers 503", map_dir)
+        rt = cls(Path(map_dir), served, config, limits, pinned_version=version, _marker=marker)
+        log.info("map %s: map version %s (%d traversals), error models %s",
+                 rt.bundle.manifest.name, served.map_version, len(served.localizer.traversals),
+                 served.models.version if served.models else None)  # fmt: skip
         return rt
 
     @property
+    def bundle(self) -> MapBundle:
+        """The bundle as the served version opened it."""
+        return self.locate.localizer.bundle
+
+    @property
     def store(self) -> ErrorModelStore:
-        return ErrorModelStore(self.bundle.error_models_dir)
+        return ErrorModelStore(self.root / "error_models")
 
     @property
     def models(self) -> ErrorModelSet | None:
         return self.locate.models
 
+    @property
+    def map_version(self) -> str | None:
+        return self.locate.map_version
+
     def reload_error_models(self, version: str | None = None) -> ErrorModelSet:
-        """Load ``version`` (default: CURRENT) fully, then swap it in."""
+        """Load ``version`` (default: CURRENT) and its map version fully, then swap both in.
+
+        Loading a map version the replica already serves reuses its localizer.
+        """
         with self._lock:
-            models = load_current(self.bundle, version)
-            if models is None:
+            marker = self.store.current_marker_mtime()
+            served = _load_served(self.root, version, self.localizer_config, self.limits,
+                                  reuse=self.locate)  # fmt: skip
+            if served.models is None:
                 raise FileNotFoundError(f"{self.store.root}: no error-model version to load")
-            self.locate = self.locate.with_models(models)
-            self._marker = self.store.current_marker_mtime()
-            log.info("serving error models %s", models.version)
-            return models
+            self.locate = served
+            self._marker = marker
+            log.info("serving map version %s with error models %s", served.map_version,
+                     served.models.version)  # fmt: skip
+            return served.models
 
     def adopt_rebuild(self, version: str | None) -> bool:
         """Serve a version this replica just rebuilt, unless it is pinned to another.
@@ -92,23 +119,51 @@ class MapRuntime:
         return True
 
     def maybe_follow_current(self) -> None:
-        """Pick up a CURRENT changed by another replica's rebuild (throttled stat)."""
+        """Pick up a CURRENT changed by another replica (throttled stat).
+
+        New models on the served map version are swapped in at once (a few files); a
+        new map version loads in a background thread while this one keeps serving.
+        """
         now = time.monotonic()
         if self.pinned_version is not None or now - self._checked < self.follow_interval_s:
             return
         self._checked = now
         marker = self.store.current_marker_mtime()
-        if marker is not None and marker != self._marker:
-            try:
-                self.reload_error_models()
-            except Exception:  # keep serving what we have; the next check retries
-                log.exception("could not load the new error-model version")
+        if marker is None or marker == self._marker or self._following is not None:
+            return
+        current = self.store.current()
+        same_map = False
+        try:
+            meta = self.store.meta(current) if current else {}
+            same_map = meta.get("map_version", self.map_version) == self.map_version
+        except Exception:  # an unreadable version: the load below logs why
+            pass
+        if same_map:
+            self._follow()
+            return
+        self._following = threading.Thread(target=self._follow, name="credloc-follow", daemon=True)
+        self._following.start()
+
+    def _follow(self) -> None:
+        try:
+            self.reload_error_models()
+        except Exception:  # keep serving what we have; the next check retries
+            log.exception("could not load the new version named in CURRENT")
+        finally:
+            self._following = None
+
+    def wait_followed(self, timeout: float = 60.0) -> None:
+        """Block until a background load started by :meth:`maybe_follow_current` ends."""
+        thread = self._following
+        if thread is not None:
+            thread.join(timeout)
 
     def close(self) -> None:
         self.locate.localizer.close()
 
     def map_info(self) -> dict[str, Any]:
-        m = self.bundle.manifest
+        served = self.locate
+        m = served.localizer.bundle.manifest
         return {
             "name": m.name,
             "format_version": m.format_version,
@@ -120,7 +175,25 @@ class MapRuntime:
                 {"name": t.name, "condition": t.condition, "role": t.role, "n_images": t.n_images}
                 for t in m.traversals
             ],
-            "served_traversals": self.locate.localizer.traversals,
-            "error_model_version": self.models.version if self.models else None,
+            "served_traversals": served.localizer.traversals,
+            "map_version": served.map_version,
+            "error_model_version": served.models.version if served.models else None,
             "stages": sorted(m.stages),
         }
+
+
+def _load_served(
+    root: Path,
+    version: str | None,
+    config: LocalizerConfig,
+    limits: ImageLimits,
+    reuse: FixService | None = None,
+) -> FixService:
+    """The FixService of error-model ``version`` (default CURRENT) and its map version."""
+    bundle = open_bundle(root, require=("features", "index"))
+    models = load_current(bundle, version)
+    mv = map_version_of(bundle, models)
+    if reuse is not None and reuse.map_version == mv.version and models is not None:
+        return reuse.with_models(models)
+    localizer = Localizer.from_bundle(bundle, traversals=list(mv.traversals), config=config)
+    return FixService(localizer, models, limits, mv.version)

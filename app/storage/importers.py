@@ -196,30 +196,71 @@ def import_csv(
         overwrite=overwrite,
     )
     for folder, rows, geodetic in parsed:
-        csv_path = folder / "poses.csv"
-        _check_unique(csv_path, rows)
-        ab = np.array([[r.a, r.b] for r in rows])
-        xy = geodetic_to_enu(ab[:, 0], ab[:, 1], geo_origin) if geodetic else ab  # type: ignore[arg-type]
-        heading, timestamp, _, _ = _fill_track(xy, rows, nominal_speed)
-        _check_time_order(csv_path, rows, timestamp)
-        conds = {r.condition or condition or "unknown" for r in rows}
-        if len(conds) > 1:
-            raise ImportErrorDetail(
-                f"{csv_path}: one traversal must have one condition, found {sorted(conds)}"
-            )
-        table = TraversalTable(
-            name=folder.name,
-            condition=conds.pop(),
-            image_id=np.array([r.image_id for r in rows], dtype=np.str_),
-            file=np.array([r.image for r in rows], dtype=np.str_),
-            timestamp=timestamp,
-            x=xy[:, 0].copy(),
-            y=xy[:, 1].copy(),
-            heading=heading,
-        )
+        table, images = _traversal(folder, folder.name, rows, geodetic, geo_origin, condition,
+                                   nominal_speed)  # fmt: skip
         role = "query" if folder.name in query_traversals else "database"
-        bundle.add_traversal(table, _images(folder, rows, csv_path), role=role)
+        bundle.add_traversal(table, images, role=role)
     return bundle
+
+
+def read_traversal(
+    folder: str | Path,
+    name: str | None = None,
+    *,
+    origin: dict[str, float] | None = None,
+    condition: str | None = None,
+    nominal_speed: float = 1.0,
+) -> tuple[TraversalTable, list[tuple[str, bytes]]]:
+    """One traversal folder of the CSV layout (its images and a ``poses.csv``), read and
+    checked as ``import csv`` reads each of its sub-folders: (table, [(file, bytes)]).
+
+    ``origin`` is the map's geodetic origin (lat, lon, alt): needed when the CSV gives
+    lat/lon, so the traversal lands in the map's local frame.
+    """
+    folder = Path(folder)
+    csv_path = folder / "poses.csv"
+    if not csv_path.is_file():
+        raise ImportErrorDetail(
+            f"{folder}: no poses.csv (a traversal folder holds its images and poses.csv)"
+        )
+    rows, geodetic = _parse_generic(csv_path)
+    geo = None if origin is None else (origin["lat"], origin["lon"], origin.get("alt", 0.0))
+    if geodetic and geo is None:
+        raise ImportErrorDetail(f"{csv_path}: lat/lon positions but the map has no geodetic origin")
+    return _traversal(folder, name or folder.name, rows, geodetic, geo, condition, nominal_speed)
+
+
+def _traversal(
+    folder: Path,
+    name: str,
+    rows: list[_Row],
+    geodetic: bool,
+    geo_origin: tuple[float, float, float] | None,
+    condition: str | None,
+    nominal_speed: float,
+) -> tuple[TraversalTable, list[tuple[str, bytes]]]:
+    csv_path = folder / "poses.csv"
+    _check_unique(csv_path, rows)
+    ab = np.array([[r.a, r.b] for r in rows])
+    xy = geodetic_to_enu(ab[:, 0], ab[:, 1], geo_origin) if geodetic else ab  # type: ignore[arg-type]
+    heading, timestamp, _, _ = _fill_track(xy, rows, nominal_speed)
+    _check_time_order(csv_path, rows, timestamp)
+    conds = {r.condition or condition or "unknown" for r in rows}
+    if len(conds) > 1:
+        raise ImportErrorDetail(
+            f"{csv_path}: one traversal must have one condition, found {sorted(conds)}"
+        )
+    table = TraversalTable(
+        name=name,
+        condition=conds.pop(),
+        image_id=np.array([r.image_id for r in rows], dtype=np.str_),
+        file=np.array([r.image for r in rows], dtype=np.str_),
+        timestamp=timestamp,
+        x=xy[:, 0].copy(),
+        y=xy[:, 1].copy(),
+        heading=heading,
+    )
+    return table, _images(folder, rows, csv_path)
 
 
 def _gardens_rows(path: Path) -> dict[str, list[tuple[int, dict[str, str]]]]:

@@ -133,13 +133,13 @@ def test_killed_rebuild_leaves_the_old_version(client: TestClient, map_copy: Pat
     store = ErrorModelStore(map_copy / "error_models")
     current = store.current()
     job_id = client.post("/v1/admin/error-models/rebuild", headers=AUTH).json()["job_id"]
-    manager = client.app.state.rebuilds
+    manager = client.app.state.jobs
     deadline = time.monotonic() + 60
-    while manager.get(job_id).pid is None and time.monotonic() < deadline:
+    while manager.local(job_id).pid is None and time.monotonic() < deadline:
         time.sleep(0.05)
     manager.kill(job_id)
     job = _wait(client, job_id)
-    assert job["state"] == "failed" and "old models keep serving" in job["error"]
+    assert job["state"] == "failed" and "the served version is unchanged" in job["error"]
     assert store.current() == current
     assert client.get("/readyz").json()["error_models"] == current
 

@@ -54,3 +54,22 @@ def test_compose_has_two_replicas_redis_and_the_map_volume() -> None:
         assert any(v.endswith(":/data/map") for v in s["volumes"])
         assert env["CREDLOC_MAP_DIR"] == "/data/map"
         assert s["depends_on"]["redis"]["condition"] == "service_healthy"
+
+
+def test_compose_runs_a_dask_scheduler_and_two_workers_from_the_same_image() -> None:
+    services = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]
+    image = services["credloc-1"]["build"]
+    scheduler = services["dask-scheduler"]
+    assert scheduler["build"] == image and scheduler["command"][:2] == ["dask", "scheduler"]
+    port = scheduler["command"][scheduler["command"].index("--port") + 1]
+    workers = [s for name, s in services.items() if name.startswith("dask-worker")]
+    assert len(workers) == 2
+    for w in workers:
+        assert w["build"] == image and w["command"][:2] == ["dask", "worker"]
+        assert w["command"][2] == f"tcp://dask-scheduler:{port}"
+        assert w["command"][w["command"].index("--nthreads") + 1] == "1"
+        assert "./map:/data/map" in w["volumes"]  # the bundle at the replicas' path
+    for name in ("credloc-1", "credloc-2"):
+        env = services[name]["environment"]
+        assert env["CREDLOC_DASK_SCHEDULER"] == f"tcp://dask-scheduler:{port}"
+        assert env["CREDLOC_MAP_DIR"] == "/data/map"

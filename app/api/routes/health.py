@@ -25,13 +25,15 @@ async def readyz(request: Request) -> Any:
     runtime = getattr(request.app.state, "runtime", None)
     if runtime is not None:
         runtime.maybe_follow_current()  # report the version this replica would serve now
-    models = runtime.models if runtime is not None else None
+    served = runtime.locate if runtime is not None else None  # one snapshot: map + models
+    models = served.models if served is not None else None
     sessions = getattr(request.app.state, "sessions", None)
     store_ok = sessions is not None and await run_in_threadpool(sessions.ping)
     ready = runtime is not None and models is not None and store_ok
     body = {
         "status": "ready" if ready else "not_ready",
         "map": runtime is not None,
+        "map_version": served.map_version if served is not None else None,
         "error_models": models.version if models is not None else None,
         "session_store": "ok" if store_ok else "unavailable",
     }
