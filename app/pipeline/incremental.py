@@ -155,16 +155,24 @@ def vocabulary_fit(run: _Build, vocab: VladVocabulary, traversal: str) -> dict[s
     ratio = float(new.mean() / max(base.mean(), 1e-12))
     relearn = ratio < RELEARN_RATIO
     verdict = "relearn it (build-map without --keep-vocabulary)" if relearn else "it still fits"
+    n_pca, dim = int(vocab.meta.get("n_pca_images", 0)), vocab.dim
+    small = 0 < n_pca < 4 * dim
+    caveat = (
+        f"; its PCA was learned from {n_pca} images for {dim} dimensions, so it fits them "
+        "closely and any new traversal keeps less (relearning is cheap at this size)"
+        if small else ""
+    )  # fmt: skip
     return {
         "retained_energy": round(float(new.mean()), 4),
         "learned_retained_energy": round(float(base.mean()), 4),
         "ratio": round(ratio, 4),
         "threshold": RELEARN_RATIO,
         "relearn": relearn,
+        "pca_images": n_pca,
         "message": (
             f"kept vocabulary on {traversal}: its PCA keeps {new.mean():.1%} of the VLAD energy "
             f"against {base.mean():.1%} on the {len(learned)} traversals it was learned from "
-            f"(ratio {ratio:.2f}, relearn below {RELEARN_RATIO}): {verdict}"
+            f"(ratio {ratio:.2f}, relearn below {RELEARN_RATIO}): {verdict}{caveat}"
         ),
     }
 

@@ -64,8 +64,10 @@ def served_traversals(bundle: MapBundle) -> tuple[str, ...]:
     """The traversals of the map version CURRENT's error models were fitted on."""
     store = ErrorModelStore(bundle.error_models_dir)
     current = store.current()
-    mv = store.meta(current).get("map_version") if current else None
-    return load_map_version(bundle, mv).traversals if mv else legacy_map_version(bundle).traversals
+    meta = store.meta(current) if current else {}
+    if meta.get("map_version"):
+        return load_map_version(bundle, meta["map_version"]).traversals
+    return legacy_map_version(bundle, meta.get("traversals")).traversals
 
 
 def add_traversal(

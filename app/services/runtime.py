@@ -34,8 +34,12 @@ log = logging.getLogger("credloc.runtime")
 def map_version_of(bundle: MapBundle, models: ErrorModelSet | None) -> MapVersion:
     """The map version ``models`` were fitted on (the bundle's database traversals for
     versions from before map versions, or when there are no models yet)."""
-    name = models.meta.get("map_version") if models is not None else None
-    return load_map_version(bundle, name) if name else legacy_map_version(bundle)
+    if models is None:
+        return legacy_map_version(bundle)
+    name = models.meta.get("map_version")
+    return (
+        load_map_version(bundle, name) if name else legacy_map_version(bundle, list(models.models))
+    )
 
 
 @dataclass

@@ -126,7 +126,8 @@ def record_map_version(
         return load_map_version(bundle, name)
     mv = MapVersion(name, tuple(content["traversals"]), content["fingerprints"],
                     content["vocabulary"], content["preset"], content["index_kind"],
-                    datetime.now(UTC).isoformat(timespec="seconds"), parent, change or {})  # fmt: skip
+                    datetime.now(UTC).isoformat(timespec="seconds"), parent,
+                    change or {"kind": "build"})  # fmt: skip
     atomic_write_json(path, mv.to_dict())
     return mv
 
@@ -162,10 +163,11 @@ def list_map_versions(bundle: MapBundle) -> list[MapVersion]:
     return sorted(out, key=lambda v: (v.created_at, v.version))
 
 
-def legacy_map_version(bundle: MapBundle) -> MapVersion:
-    """What an error-model version without a ``map_version`` is served with: the bundle's
-    database traversals (as every version was before map versions existed)."""
-    content = _content(bundle, bundle.traversal_names("database"))
+def legacy_map_version(bundle: MapBundle, traversals: list[str] | None = None) -> MapVersion:
+    """What an error-model version without a ``map_version`` is served with: the
+    traversals it has models for (``traversals``), else the bundle's database ones."""
+    names = [t for t in bundle.traversal_names() if t in traversals] if traversals else None
+    content = _content(bundle, names or bundle.traversal_names("database"))
     return MapVersion(version_name(content), tuple(content["traversals"]),
                       content["fingerprints"], content["vocabulary"], content["preset"],
                       content["index_kind"], bundle.manifest.created_at, None,

@@ -96,7 +96,16 @@ def test_embedded_records_equal_the_single_machine_cross_validation(
                 assert run.n_kpm.max() > 24  # the pair has real fixes, not all no-fix
 
 
-def test_chunked_pairs_join_to_the_same_runs_and_resume(tiny: Path, sim_tiny_map: Path) -> None:
+@pytest.fixture(scope="module")
+def embedded() -> Iterator[BatchCluster]:
+    """One embedded LocalCluster for the tests below (its start costs seconds)."""
+    with BatchCluster(n_workers=2) as cluster:
+        yield cluster
+
+
+def test_chunked_pairs_join_to_the_same_runs_and_resume(
+    tiny: Path, sim_tiny_map: Path, embedded: BatchCluster
+) -> None:
     bundle = open_bundle(tiny)
     db = bundle.traversal_names("database")
     ws = Workspace.open(bundle, db)
@@ -109,8 +118,7 @@ def test_chunked_pairs_join_to_the_same_runs_and_resume(tiny: Path, sim_tiny_map
     first = plans[0]
     tasks, _ = pair_tasks(bundle, [first], task_config(), ws.key)
     localize_pair_rows(*tasks[0].args)
-    with BatchCluster(n_workers=2) as cluster:
-        counts = compute_pairs(cluster, bundle, pairs, ws.cache_dir, ws.key, chunk_rows=4)
+    counts = compute_pairs(embedded, bundle, pairs, ws.cache_dir, ws.key, chunk_rows=4)
     assert counts == {"pairs": 2, "tasks": 3, "cached_chunks": 1}
     assert not list(ws.cache_dir.glob("chunks/*.npz"))  # joined and removed
     reference = pair_files(sim_tiny_map)
@@ -118,10 +126,11 @@ def test_chunked_pairs_join_to_the_same_runs_and_resume(tiny: Path, sim_tiny_map
         assert_runs_equal(run, reference[name])
 
 
-def test_a_failing_task_stops_the_batch_with_its_name(tmp_path: Path) -> None:
+def test_a_failing_task_stops_the_batch_with_its_name(embedded: BatchCluster) -> None:
     tasks = [Task(task_key("t", i), _fails_on_two, (i,), f"item {i}") for i in range(4)]
-    with BatchCluster(n_workers=1) as cluster, pytest.raises(Exception, match="item 2"):
-        cluster.run(tasks)
+    with pytest.raises(Exception, match="item 2") as failed:
+        embedded.run(tasks)
+    assert "two is broken" in str(failed.value)
 
 
 def _fails_on_two(i: int) -> int:
