@@ -96,6 +96,24 @@ def cmd_build_map(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export_features(args: argparse.Namespace) -> int:
+    from app.storage.bundle import open_bundle
+    from app.storage.hloc_features import export_hloc
+
+    bundle = open_bundle(args.bundle, require=("features",))
+    names = args.traversals or bundle.traversal_names()
+    unknown = [t for t in names if t not in bundle.traversal_names()]
+    if unknown:
+        raise KeyError(f"traversals {unknown} not in {bundle.traversal_names()}")
+    out = Path(args.out) if args.out else bundle.root / "export"
+    for t in names:
+        path = out / t / "features.h5"
+        with bundle.feature_store(t) as store:
+            n = export_hloc(store, path)
+        print(f"{t}: {n} images -> {path} ({path.stat().st_size / max(n, 1) / 1000:.1f} KB/image)")
+    return 0
+
+
 def cmd_localize(args: argparse.Namespace) -> int:
     from app.services.localizer import Localizer, result_to_dict
     from app.storage.bundle import open_bundle
@@ -341,6 +359,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_build_map)
+
+    s = sub.add_parser("export-features",
+                       help="write the map's local features as hloc-style features.h5 files")  # fmt: skip
+    s.add_argument("bundle")
+    s.add_argument("--traversals", type=_csv_list, default=None, help="default: all")
+    s.add_argument("--out", default=None, help="folder (default: BUNDLE/export); writes "
+                   "OUT/<traversal>/features.h5")  # fmt: skip
+    s.set_defaults(func=cmd_export_features)
 
     s = sub.add_parser("build-error-models", help="cross-validate traversals and fit error models")
     s.add_argument("bundle")

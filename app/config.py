@@ -38,6 +38,9 @@ class LocalizerSettings(BaseModel):
     mode: str = Field("per-traversal", pattern="^(per-traversal|pooled)$")
     query_keypoints: int | None = Field(None, ge=64, le=8192)
     min_inliers: int | None = Field(None, ge=0, description="None: the preset's default")
+    feature_cache_mb: float = Field(
+        256.0, ge=0, description="map-image features kept in memory (LRU); 0: read every time"
+    )
 
 
 class FilterSettings(BaseModel):

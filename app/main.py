@@ -77,7 +77,8 @@ def load_runtime(settings: Settings) -> MapRuntime:
 
 def localizer_config(settings: Settings) -> LocalizerConfig:
     s = settings.localizer
-    changes: dict[str, Any] = {"mode": s.mode, "top_n": s.top_n, "limits": image_limits(settings)}
+    changes: dict[str, Any] = {"mode": s.mode, "top_n": s.top_n, "limits": image_limits(settings),
+                               "feature_cache_mb": s.feature_cache_mb}  # fmt: skip
     if s.query_keypoints is not None:
         changes["query_keypoints"] = s.query_keypoints
     if s.min_inliers is not None:

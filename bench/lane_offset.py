@@ -27,7 +27,6 @@ from app.domain.matching.parallax import GroundCamera, relative_offset  # noqa: 
 from app.domain.matching.verify import MagsacVerifier  # noqa: E402
 from app.services.localizer import LocalizerConfig  # noqa: E402
 from app.storage.bundle import MapBundle, open_bundle  # noqa: E402
-from app.storage.features import read_features  # noqa: E402
 
 MIN_INLIERS = 24  # the localizer's no-fix floor
 
@@ -39,10 +38,10 @@ def measure(bundle: MapBundle, query: str, db: str, frames: int, cam: GroundCame
     cfg = LocalizerConfig()
     verifier = MagsacVerifier(cfg.ransac_threshold_px, cfg.ransac_confidence, cfg.ransac_max_iters)
     est, table, inliers, ground = [], [], [], []
+    q_store, m_store = bundle.feature_store(query), bundle.feature_store(db)
     for i in np.linspace(0, len(qt.x) - 1, frames).astype(int):
         j = int(np.argmin((mt.x - qt.x[i]) ** 2 + (mt.y - qt.y[i]) ** 2))
-        fq = read_features(bundle.features_path(query), str(qt.image_id[i]))
-        fm = read_features(bundle.features_path(db), str(mt.image_id[j]))
+        fq, fm = q_store.read(int(i)), m_store.read(j)
         pm = match_pair(fq.descriptors, fm.descriptors, threshold)
         if len(pm.query_idx) < 8:
             continue

@@ -29,7 +29,7 @@ from app.pipeline.mapbuild import build_map
 from app.services.localizer import Localizer, LocalizerConfig
 from app.storage.bundle import MapBundle, open_bundle
 
-STAGES = ("decode", "extract", "retrieve", "match", "verify", "total")
+STAGES = ("decode", "extract", "retrieve", "read", "match", "verify", "total")
 
 
 def make_gp9(out: Path, built: Path) -> Path:
@@ -47,7 +47,7 @@ def make_gp9(out: Path, built: Path) -> Path:
             (str(f), (src.traversal_dir(base) / "images" / str(f)).read_bytes()) for f in table.file
         )
         bundle.add_traversal(renamed, files, role=role)
-        shutil.copy(src.features_path(base), bundle.features_path(name))
+        shutil.copytree(src.features_dir(base), bundle.features_dir(name))
     bundle.update_manifest(feature_preset=src.manifest.feature_preset)
     build_map(out, progress=False)
     return out

@@ -54,10 +54,34 @@ def test_a_corrupt_features_file_is_named(
     # was: FeatureFileError traceback, exit 1 (localize, build-error-models, evaluate)
     bundle = tmp_path / "map"
     shutil.copytree(sim_tiny_map, bundle)
-    broken = next(bundle.glob("traversals/*/features.h5"))
-    broken.write_bytes(b"")
+    layout = next(bundle.glob("traversals/*/features/layout.json"))
+    data = next(layout.parent.glob("*.bin"))
+    data.write_bytes(data.read_bytes()[:-16])
     image = next(sim_tiny_map.glob("traversals/q_night/images/*"))
-    _fails(["localize", str(bundle), str(image)], capsys, str(broken), "cannot open features file")
+    _fails(["localize", str(bundle), str(image)], capsys, str(layout), "truncated")
+    layout.write_text("{")
+    _fails(["localize", str(bundle), str(image)], capsys, str(layout), "unreadable")
+
+
+def test_an_unconverted_bundle_is_told_to_convert_and_build_map_converts_it(
+    sim_tiny_map: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    from app.storage.bundle import open_bundle
+
+    bundle = tmp_path / "map"
+    shutil.copytree(sim_tiny_map, bundle)
+    assert main(["export-features", str(bundle), "--out", str(tmp_path / "x")]) == 0
+    for t in open_bundle(bundle).traversal_names():  # a bundle from before the serving layout
+        shutil.move(tmp_path / "x" / t / "features.h5", bundle / "traversals" / t)
+        shutil.rmtree(bundle / "traversals" / t / "features")
+    monkeypatch.setenv("CREDLOC_MAP_DIR", str(bundle))
+    _fails(["serve"], capsys, "stored as features.h5 only", f"credloc build-map {bundle}")
+    assert main(["build-map", str(bundle), "--quiet"]) == 0
+    b = open_bundle(bundle, require=("features", "index"))
+    assert not list(bundle.glob("traversals/*/features.h5"))  # one stored copy
+    with b.feature_store("q_night") as store:
+        assert len(store) == len(b.table("q_night"))
 
 
 def test_evaluate_out_under_a_file_fails_before_the_run(

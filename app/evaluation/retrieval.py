@@ -42,7 +42,6 @@ import numpy as np
 from app.domain.types import LocalizationResult, VerifiedCandidate
 from app.services.localizer import Localizer, LocalizerConfig
 from app.storage.bundle import MapBundle, open_bundle
-from app.storage.features import iter_features
 
 PLACE_TOLERANCES = (0, 1, 2, 5)
 METRE_TOLERANCES = (5, 10, 25)
@@ -136,12 +135,12 @@ def localize_traversal(
     localizer: Localizer, bundle: MapBundle, query: str, database: Sequence[str]
 ) -> list[LocalizationResult]:
     """Localise every stored image of ``query`` against ``database`` (table order)."""
-    ids = [str(i) for i in bundle.table(query).image_id]
-    return [
-        localizer.localize_features(f.keypoints, f.descriptors, f.image_size, database,
-                                    global_descriptor=localizer.stored_global(query, image_id))
-        for image_id, f in iter_features(bundle.features_path(query), ids)
-    ]  # fmt: skip
+    with bundle.feature_store(query) as store:
+        return [
+            localizer.localize_features(f.keypoints, f.descriptors, f.image_size, database,
+                                        global_descriptor=localizer.stored_global(query, image_id))
+            for image_id, f in store.iter()
+        ]  # fmt: skip
 
 
 def evaluate_retrieval(

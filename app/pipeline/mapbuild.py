@@ -4,9 +4,13 @@ Stages, each recorded in the manifest when complete:
 
 ``features``
     Every image of every traversal through :func:`app.domain.imageio.load_image`
-    and the preset's extractor into ``traversals/<t>/features.h5`` (hloc layout).
-    Resumable: images already in a traversal's file (or its ``.partial``) are
-    skipped, so a killed build continues where it stopped.
+    and the preset's extractor into ``traversals/<t>/features/``, the serving layout
+    of :mod:`app.storage.features`: chunks of ``chunk_images`` images, each written
+    atomically, then one publish per traversal. Resumable: images already published
+    or in a chunk are skipped, so a killed build continues where it stopped. A
+    bundle from before that layout (``features.h5``) is converted, not re-extracted,
+    and its features.h5 removed (one stored copy; ``credloc export-features`` writes
+    it again on demand).
 ``index``
     VLAD centroids (k-means) and PCA learned from the *database*-role traversals
     only (query-role traversals never shape the map), then the global descriptor
@@ -25,6 +29,7 @@ and recomputes the dense VLADs, but never the stored local features.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -42,7 +47,8 @@ from app.domain.imageio import ImageLimits, load_image
 from app.domain.retrieval.faiss_index import build_index
 from app.domain.threads import configure_torch_threads
 from app.storage.bundle import BundleError, MapBundle, open_bundle
-from app.storage.features import FeatureFileWriter, iter_features, list_image_ids
+from app.storage.feature_writer import FeatureStoreWriter
+from app.storage.features import FeatureFileError
 from app.storage.globals import (
     RawVladCache,
     load_vocabulary,
@@ -51,8 +57,11 @@ from app.storage.globals import (
     save_vocabulary,
     vocabulary_id,
 )
+from app.storage.hloc_features import import_hloc
 
 KMEANS_POOL = 200_000  # descriptors pooled for k-means
+FEATURE_CHUNK = 64  # images per feature chunk: what a killed build loses at most
+log = logging.getLogger("credloc.mapbuild")
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,8 +89,10 @@ class _Build:
         extractor: LocalFeatures | None,
         device: str,
         limits: ImageLimits | None,
+        chunk_images: int = FEATURE_CHUNK,
     ) -> None:
         self.bundle, self.preset, self.settings = bundle, preset, settings
+        self.chunk_images = max(1, int(chunk_images))
         self.progress, self.device, self.limits = progress, device, limits
         self._extractor = extractor
         self.dense = preset.global_source == "dense"
@@ -143,6 +154,7 @@ def build_map(
     torch_threads: int | None = None,
     limits: ImageLimits | None = None,
     extractor: LocalFeatures | None = None,
+    chunk_images: int = FEATURE_CHUNK,
 ) -> dict[str, Any]:
     """Build (or finish building) a map bundle's features and indexes.
 
@@ -160,6 +172,8 @@ def build_map(
         Recompute the index stage even when a matching one is recorded.
     extractor
         Use this extractor instead of the preset's (tests count calls with it).
+    chunk_images
+        Images per feature chunk (written atomically; a kill loses at most one).
 
     Returns
     -------
@@ -173,12 +187,17 @@ def build_map(
     configure_torch_threads(torch_threads)
     if bundle.manifest.feature_preset != p.name:
         bundle.update_manifest(feature_preset=p.name)
-    run = _Build(bundle, p, settings or IndexSettings(), progress, extractor, device, limits)
+    run = _Build(bundle, p, settings or IndexSettings(), progress, extractor, device, limits,
+                 chunk_images)  # fmt: skip
     centroids = dense_centroids(run, rebuild_index) if run.dense else None
     counts = extract_features(run, centroids)
-    bundle.set_stage("features", {"preset": p.name, "n_images": _n_images(bundle),
-                                  "bytes_per_image": _bytes_per_image(bundle)["features"],
-                                  "completed_at": _now()})  # fmt: skip
+    recorded = bundle.manifest.stages.get("features", {})
+    if any(c[0] for c in counts.values()) or recorded.get("n_images") != _n_images(bundle):
+        # a conversion (or a rerun) extracts nothing: the stage, which keys the cached
+        # pair records, stays as it was
+        bundle.set_stage("features", {"preset": p.name, "n_images": _n_images(bundle),
+                                      "bytes_per_image": _bytes_per_image(bundle)["features"],
+                                      "completed_at": _now()})  # fmt: skip
     index_ran = build_index_stage(run, centroids, rebuild_index)
     return {
         "preset": p.name,
@@ -198,32 +217,64 @@ def _cache(run: _Build, traversal: str, centroids: np.ndarray) -> RawVladCache:
 
 
 def extract_features(run: _Build, centroids: np.ndarray | None) -> dict[str, tuple[int, int]]:
-    """Fill features.h5 (and the dense-VLAD cache); {traversal: (extracted, skipped)}."""
-    todo: dict[str, tuple[set[int], set[int]]] = {}
+    """Fill every traversal's feature layout (and the dense-VLAD cache).
+
+    Returns {traversal: (extracted, skipped)}. Features an older bundle holds in
+    features.h5 are converted first (counted as skipped: nothing is extracted again).
+    """
+    todo: dict[str, tuple[FeatureStoreWriter, set[int], set[int]]] = {}
     for t in run.bundle.traversal_names():
-        path = run.bundle.features_path(t)
-        done = set(list_image_ids(path)) if path.exists() else set()
-        ids = [str(i) for i in run.bundle.table(t).image_id]
-        sparse = {i for i, image_id in enumerate(ids) if image_id not in done}
+        writer = run.bundle.feature_writer(t, run.preset.name, run.preset.dtype)
+        _convert_hloc(run, t, writer)
+        sparse = set(writer.todo_rows().tolist())
         raw: set[int] = set()
         if centroids is not None:
             with _cache(run, t, centroids) as cache:
                 raw = set(np.flatnonzero(~cache.done()).tolist())
-        todo[t] = (sparse, raw)
+        todo[t] = (writer, sparse, raw)
     total = sum(len(run.bundle.table(t)) for t in todo)
-    remaining = sum(len(s | r) for s, r in todo.values())
-    result = {t: (0, len(run.bundle.table(t)) - len(s)) for t, (s, _) in todo.items()}
+    remaining = sum(len(s | r) for _, s, r in todo.values())
+    result = {t: (0, len(run.bundle.table(t)) - len(s)) for t, (_, s, _) in todo.items()}
     with tqdm(total=total, initial=total - remaining, desc="features", unit="img",
               disable=not run.progress or remaining == 0) as bar:  # fmt: skip
-        for t, (sparse, raw) in todo.items():
+        for t, (writer, sparse, raw) in todo.items():
             if sparse or raw:
-                result[t] = _extract_traversal(run, t, sparse, raw, centroids, bar)
+                result[t] = _extract_traversal(run, t, writer, sparse, raw, centroids, bar)
+            if not writer.up_to_date():
+                writer.publish()
+            _drop_hloc(run.bundle, t)
     return result
+
+
+def _convert_hloc(run: _Build, traversal: str, writer: FeatureStoreWriter) -> None:
+    """Chunk what an older bundle's features.h5 (or its .partial) holds, unextracted."""
+    h5 = run.bundle.hloc_features_path(traversal)
+    for path in (h5, h5.with_name(h5.name + ".partial")):
+        if not path.is_file():
+            continue
+        try:
+            n = import_hloc(path, writer, chunk=run.chunk_images * 4)
+        except FeatureFileError as exc:
+            if path == h5:
+                raise
+            log.warning("ignoring %s (%s)", path, exc)  # killed old-style writes: extract
+            continue
+        if n:
+            log.info("%s: %d images converted from %s to the serving layout", traversal, n,
+                     path.name)  # fmt: skip
+
+
+def _drop_hloc(bundle: MapBundle, traversal: str) -> None:
+    # one stored copy: once published, features.h5 is what `export-features` makes
+    h5 = bundle.hloc_features_path(traversal)
+    for path in (h5, h5.with_name(h5.name + ".partial")):
+        path.unlink(missing_ok=True)
 
 
 def _extract_traversal(
     run: _Build,
     traversal: str,
+    writer: FeatureStoreWriter,
     sparse: set[int],
     raw: set[int],
     centroids: np.ndarray | None,
@@ -234,18 +285,20 @@ def _extract_traversal(
     extracted = 0
     cache = _cache(run, traversal, centroids) if centroids is not None and raw else None
     try:
-        with FeatureFileWriter(run.bundle.features_path(traversal), p.name, p.dtype) as out:
-            done = out.done_ids()  # the partial file may hold more than features.h5 did
-            sparse -= {i for i, image_id in enumerate(table.image_id) if str(image_id) in done}
-            for i in sorted(sparse | raw):
-                feats = run.extractor.extract(run.image(traversal, i), p.max_keypoints, i in raw)
-                if i in sparse:
-                    out.write(str(table.image_id[i]), feats)
-                    extracted += 1
-                if cache is not None and i in raw and feats.dense is not None:
-                    cache.write(i, vlad(feats.dense, centroids))  # type: ignore[arg-type]
+        for rows in writer.chunks(sorted(sparse | raw), run.chunk_images):
+            feats = []
+            for i in rows:
+                f = run.extractor.extract(run.image(traversal, i), p.max_keypoints, i in raw)
+                feats.append(f)
+                if cache is not None and i in raw and f.dense is not None:
+                    cache.write(i, vlad(f.dense, centroids))  # type: ignore[arg-type]
                 bar.update(1)
-            out.commit()
+            local = [(i, f) for i, f in zip(rows, feats, strict=True) if i in sparse]
+            if local:
+                writer.write_chunk([i for i, _ in local], [f for _, f in local])
+                extracted += len(local)
+            if cache is not None:
+                cache.flush()
     finally:
         if cache is not None:
             cache.close()
@@ -299,9 +352,9 @@ def dense_centroids(run: _Build, force: bool = False) -> np.ndarray:
 
 def _stored_descriptors(bundle: MapBundle, rows: dict[str, list[int]]) -> Iterator[np.ndarray]:
     for t, idx in rows.items():
-        ids = [str(bundle.table(t).image_id[i]) for i in idx]
-        for _, feats in iter_features(bundle.features_path(t), ids):
-            yield feats.descriptors.astype(np.float32)
+        with bundle.feature_store(t) as store:
+            for _, feats in store.iter(idx):
+                yield feats.descriptors.astype(np.float32)
 
 
 def keypoint_centroids(run: _Build) -> np.ndarray:
@@ -316,7 +369,7 @@ def keypoint_centroids(run: _Build) -> np.ndarray:
 def _raw_vlads(
     run: _Build, traversal: str, centroids: np.ndarray, rows: Sequence[int] | np.ndarray
 ) -> np.ndarray:
-    """Un-projected VLADs (len(rows), k*D) of one traversal, from the cache or features.h5."""
+    """Un-projected VLADs (len(rows), k*D) of one traversal, from the cache or the features."""
     if run.dense:
         with _cache(run, traversal, centroids) as cache:
             return cache.read(np.asarray(rows, np.int64))
@@ -385,14 +438,18 @@ def _bytes_per_image(bundle: MapBundle) -> dict[str, float]:
     n = sum(_n_images(bundle).values()) or 1
 
     def size(paths: list[Path]) -> float:
-        return round(sum(p.stat().st_size for p in paths if p.exists()) / n, 1)
+        return round(sum(p.stat().st_size for p in paths if p.is_file()) / n, 1)
 
     names = bundle.traversal_names()
     return {
-        "features": size([bundle.features_path(t) for t in names]),
+        "features": size([p for t in names for p in _tree(bundle.features_dir(t))]),
         "global": size([bundle.global_path(t) for t in names]),
         "index": size([bundle.index_path(t) for t in names]),
     }
+
+
+def _tree(directory: Path) -> list[Path]:
+    return list(directory.rglob("*")) if directory.is_dir() else []
 
 
 def _now() -> str:

@@ -3,17 +3,21 @@
 Pipeline (paper § Location Prediction from Image Retrieval, per-traversal variant):
 
     decode -> extract (local features) -> retrieve (VLAD + FAISS: top-n of each
-    traversal) -> match (MNN of the query against all candidates, one bmm)
-    -> verify (MAGSAC++ on the best few by putative count; n_kpm = inliers)
+    traversal) -> read (the candidates' stored features) -> match (MNN of the query
+    against each candidate) -> verify (MAGSAC++ on the best few by putative count;
+    n_kpm = inliers)
 
 The winner is the verified candidate with the most inliers; below ``min_inliers`` the
-answer is ``no_fix``. Map features of every loaded traversal are held in memory from
-construction on (fp16, padded to the preset's keypoint count), so a query reads no
-file. No HTTP here: the API and CLI call these methods.
+answer is ``no_fix``. Construction loads the tables, indexes and vocabulary only; map
+features are read per candidate from each traversal's serving layout
+(:class:`app.storage.features.FeatureStore`) through a least-recently-used cache
+bounded by ``feature_cache_mb``, so memory does not grow with the map. No HTTP here:
+the API and CLI call these methods.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -38,7 +42,7 @@ from app.domain.retrieval.candidates import (
 from app.domain.threads import configure_torch_threads, limit_blas_threads
 from app.domain.types import LocalizationResult, RetrievalHit, VerifiedCandidate
 from app.storage.bundle import BundleIncomplete, MapBundle
-from app.storage.features import load_padded, read_features
+from app.storage.features import FeatureCache, FeatureStore
 from app.storage.globals import load_global_descriptors, load_index, load_vocabulary
 
 # Chance inliers. MAGSAC++ always finds some "inliers" among wrong matches. Measured on
@@ -85,6 +89,7 @@ class LocalizerConfig:
     ransac_confidence: float = 0.999
     ransac_max_iters: int = 2000
     verify_workers: int = 2
+    feature_cache_mb: float = 256.0  # ~1,800 map images at 1024 XFeat keypoints
     torch_threads: int | None = None
     device: str = "cpu"
     limits: ImageLimits = field(default_factory=ImageLimits)
@@ -94,20 +99,12 @@ class LocalizerConfig:
             raise ValueError(f"mode must be one of {RETRIEVAL_MODES}, got {self.mode!r}")
         if self.top_n < 1 or self.n_verify < 1:
             raise ValueError("top_n and n_verify must be >= 1")
+        if self.feature_cache_mb < 0:
+            raise ValueError("feature_cache_mb must be >= 0")
 
     @property
     def inlier_floor(self) -> int:
         return DEFAULT_MIN_INLIERS if self.min_inliers is None else int(self.min_inliers)
-
-
-@dataclass(frozen=True)
-class _TraversalFeatures:
-    """One traversal's map features in memory: (N, K, D) fp16 padded, (N, K, 2), (N,)."""
-
-    descriptors: torch.Tensor
-    keypoints: npt.NDArray[np.float32]
-    counts: npt.NDArray[np.int64]
-    image_sizes: npt.NDArray[np.int64]
 
 
 class Localizer:
@@ -134,9 +131,12 @@ class Localizer:
             raise BundleIncomplete(f"{bundle.root}: vocabulary has no PCA yet; finish build-map")
         self.dense = preset.global_source == "dense"
         self._globals: dict[str, np.ndarray] = {}
+        self._other_stores: dict[str, FeatureStore] = {}
+        self._lock = threading.Lock()
         self.tables = {t: bundle.table(t) for t in self.traversals}
         ids = {t: [str(i) for i in self.tables[t].image_id] for t in self.traversals}
-        self.features = {t: self._load_features(t, ids[t]) for t in self.traversals}
+        self.stores = {t: bundle.feature_store(t) for t in self.traversals}  # tables only
+        self.cache = FeatureCache(int(config.feature_cache_mb * 1e6))
         self.retriever = self._make_retriever(ids)
         self.extractor = make_extractor(preset, device=config.device)
         self.query_keypoints = config.query_keypoints or preset.query_max_keypoints
@@ -167,14 +167,10 @@ class Localizer:
 
     def close(self) -> None:
         self._pool.shutdown(wait=False)
+        for store in [*self.stores.values(), *self._other_stores.values()]:
+            store.close()
 
     # -- construction helpers ---------------------------------------------------------
-    def _load_features(self, traversal: str, ids: list[str]) -> _TraversalFeatures:
-        path = self.bundle.features_path(traversal)
-        padded = load_padded(path, ids, self.preset.max_keypoints, preset=self.preset.name)
-        desc = torch.from_numpy(padded.descriptors.astype(np.float16, copy=False))
-        return _TraversalFeatures(desc, padded.keypoints, padded.counts, padded.image_sizes)
-
     def _make_retriever(self, ids: dict[str, list[str]]) -> PerTraversalRetriever | PooledRetriever:
         if self.config.mode == "pooled":
             vecs = {t: load_global_descriptors(self.bundle.global_path(t)) for t in self.traversals}
@@ -216,7 +212,7 @@ class Localizer:
     ) -> LocalizationResult:
         """Localise already-extracted features (e.g. a stored map image).
 
-        Rows must be sorted best first (as extractors and features.h5 store them);
+        Rows must be sorted best first (as extractors and the map store them);
         they are cut to ``max_keypoints`` (default: the query keypoint count), which
         for XFeat gives exactly the features a live query of the same image gets.
         ``global_descriptor`` (dim,) is required when the map uses dense VLAD (the
@@ -255,14 +251,19 @@ class Localizer:
         return np.asarray(self._globals[traversal][row], np.float32)
 
     def stored_features(self, traversal: str, image_id: str) -> LocalFeatureSet:
-        """A map image's features: from memory when its traversal is loaded, else features.h5."""
-        if traversal in self.features:
-            row = self.tables[traversal].index_of(image_id)
-            tf = self.features[traversal]
-            n = int(tf.counts[row])
-            return LocalFeatureSet(tf.keypoints[row, :n], tf.descriptors[row, :n].numpy(),
-                                   np.zeros(n, np.float32), tf.image_sizes[row])  # fmt: skip
-        return read_features(self.bundle.features_path(traversal), image_id)
+        """A map image's stored features (through the cache when its traversal is served)."""
+        if traversal in self.stores:
+            return self.map_features(traversal, self.tables[traversal].index_of(image_id))
+        with self._lock:
+            if traversal not in self._other_stores:  # e.g. a held-out query traversal
+                self._other_stores[traversal] = self.bundle.feature_store(traversal)
+            store = self._other_stores[traversal]
+        return store.read(store.row_of(image_id))
+
+    def map_features(self, traversal: str, row: int) -> LocalFeatureSet:
+        """A served map image's features (the preset's best keypoints), cached."""
+        store = self.stores[traversal]
+        return self.cache.get((traversal, row), lambda: store.read(row, self.preset.max_keypoints))
 
     # -- the pipeline -----------------------------------------------------------------
     def _from_image(
@@ -298,10 +299,13 @@ class Localizer:
         hits = self.retriever.retrieve(global_descriptor, self.config.top_n, names)
         timings["retrieve"] = _ms(t) + encode_ms
         t = time.perf_counter()
-        matches = self._match(feats, hits)
+        cands = [self.map_features(h.traversal, h.index) for h in hits]
+        timings["read"] = _ms(t)
+        t = time.perf_counter()
+        matches = self._match(feats, cands)
         timings["match"] = _ms(t)
         t = time.perf_counter()
-        verified = self._verify(feats, hits, matches)
+        verified = self._verify(feats, hits, cands, matches)
         timings["verify"] = _ms(t)
         if not verified or verified[0].n_kpm < self.config.inlier_floor:
             best = verified[0].n_kpm if verified else 0
@@ -318,16 +322,18 @@ class Localizer:
             raise KeyError(f"traversals {missing} are not loaded; loaded: {self.traversals}")
         return list(traversals)
 
-    def _match(self, feats: LocalFeatureSet, hits: list[RetrievalHit]) -> list[PairMatches]:
-        if not hits:
+    def _match(self, feats: LocalFeatureSet, cands: list[LocalFeatureSet]) -> list[PairMatches]:
+        if not cands:
             return []
-        cand = torch.cat([self.features[h.traversal].descriptors[h.index][None] for h in hits])
-        counts = torch.tensor([int(self.features[h.traversal].counts[h.index]) for h in hits])
         query = torch.from_numpy(np.ascontiguousarray(feats.descriptors, np.float32))
-        return self.matcher.match_batch(query, cand, counts)
+        return self.matcher.match_each(query, [torch.from_numpy(c.descriptors) for c in cands])
 
     def _verify(
-        self, feats: LocalFeatureSet, hits: list[RetrievalHit], matches: list[PairMatches]
+        self,
+        feats: LocalFeatureSet,
+        hits: list[RetrievalHit],
+        cands: list[LocalFeatureSet],
+        matches: list[PairMatches],
     ) -> list[VerifiedCandidate]:
         order = sorted(range(len(hits)), key=lambda i: (-len(matches[i]), -hits[i].score))
         chosen = [
@@ -335,8 +341,7 @@ class Localizer:
         ]
 
         def run(i: int) -> int:
-            h, m = hits[i], matches[i]
-            map_kp = self.features[h.traversal].keypoints[h.index]
+            m, map_kp = matches[i], cands[i].keypoints
             return self.verifier.verify(feats.keypoints[m.query_idx], map_kp[m.map_idx]).n_inliers
 
         inliers = list(self._pool.map(run, chosen)) if len(chosen) > 1 else [run(i) for i in chosen]
@@ -358,7 +363,8 @@ class Localizer:
         t0: float,
         reason: str,
     ) -> LocalizationResult:
-        timings = {"retrieve": 0.0, "match": 0.0, "verify": 0.0, **timings, "total": _ms(t0)}
+        timings = {"retrieve": 0.0, "read": 0.0, "match": 0.0, "verify": 0.0, **timings,
+                   "total": _ms(t0)}  # fmt: skip
         return LocalizationResult("no_fix", None, candidates, timings, reason)
 
     def with_config(self, **changes: Any) -> LocalizerConfig:

@@ -6,7 +6,9 @@ Layout (documented for operators in models/README.md)::
       manifest.json                 format version, name, feature preset, origin, traversals
       traversals/<name>/images.csv  image table (image_id, file, timestamp, x, y, heading, ...)
       traversals/<name>/images/     the image files named in the table
-      traversals/<name>/features.h5 local features, hloc layout (build-map)
+      traversals/<name>/features/   local features, serving layout (build-map; see
+                                    app/storage/features.py); features.h5 only in bundles
+                                    not converted yet, or written by export-features
       traversals/<name>/global.npy  global descriptors (build-map)
       traversals/<name>/index.faiss FAISS index over global.npy (build-map)
       vocabulary/                   VLAD vocabulary + PCA (build-map)
@@ -27,7 +29,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from numpy.typing import DTypeLike
+
 from app.storage.atomic import atomic_write_json
+from app.storage.feature_writer import FeatureStoreWriter
+from app.storage.features import LAYOUT_FILE, FeatureStore
 from app.storage.tables import TraversalTable
 
 BUNDLE_FORMAT = "credloc-map-bundle"
@@ -225,7 +231,26 @@ class MapBundle:
     def image_path(self, traversal: str, index: int) -> Path:
         return self.traversal_dir(traversal) / "images" / str(self.table(traversal).file[index])
 
-    def features_path(self, traversal: str) -> Path:
+    def features_dir(self, traversal: str) -> Path:
+        """The serving layout of a traversal's local features (app.storage.features)."""
+        return self.traversal_dir(traversal) / "features"
+
+    def feature_store(self, traversal: str) -> FeatureStore:
+        """Open a traversal's published features (checked against preset and table).
+
+        The one way readers get at stored local features: the localizer, the
+        cross-validation runs, evaluations and the build itself.
+        """
+        ids = self.table(traversal).image_id
+        return FeatureStore.open(self.features_dir(traversal), self.manifest.feature_preset, ids)
+
+    def feature_writer(self, traversal: str, preset: str, dtype: DTypeLike) -> FeatureStoreWriter:
+        """A chunked writer of a traversal's features in table order (see storage.features)."""
+        ids = [str(i) for i in self.table(traversal).image_id]
+        return FeatureStoreWriter(self.features_dir(traversal), preset, dtype, ids)
+
+    def hloc_features_path(self, traversal: str) -> Path:
+        """hloc's features.h5: what older bundles hold, converted in by build-map."""
         return self.traversal_dir(traversal) / "features.h5"
 
     def global_path(self, traversal: str) -> Path:
@@ -250,8 +275,9 @@ class MapBundle:
 def open_bundle(root: str | Path, require: Iterable[str] = ()) -> MapBundle:
     """Open and check a bundle.
 
-    ``require`` names build stages that must be complete: ``"features"`` (HDF5 per
-    traversal), ``"index"`` (global descriptors, FAISS index, vocabulary). Raises
+    ``require`` names build stages that must be complete: ``"features"`` (the
+    serving layout of every traversal; a bundle with features.h5 only is told to
+    convert), ``"index"`` (global descriptors, FAISS index, vocabulary). Raises
     :class:`BundleNotFound`, :class:`BundleFormatError` or :class:`BundleIncomplete`
     with the path at fault.
     """
@@ -279,7 +305,16 @@ def open_bundle(root: str | Path, require: Iterable[str] = ()) -> MapBundle:
 
 def _check_stage(bundle: MapBundle, stage: str) -> None:
     if stage == "features":
-        needed = [bundle.features_path(t) for t in bundle.traversal_names()]
+        unconverted = [t for t in bundle.traversal_names()
+                       if not (bundle.features_dir(t) / LAYOUT_FILE).is_file()
+                       and bundle.hloc_features_path(t).is_file()]  # fmt: skip
+        if unconverted:
+            raise BundleIncomplete(
+                f"{bundle.root}: features of {unconverted} are stored as features.h5 only "
+                f"(the layout before per-image reads); run `credloc build-map {bundle.root}` "
+                "once to convert them (nothing is extracted again)"
+            )
+        needed = [bundle.features_dir(t) / LAYOUT_FILE for t in bundle.traversal_names()]
     elif stage == "index":
         needed = [bundle.global_path(t) for t in bundle.traversal_names()]
         needed += [bundle.index_path(t) for t in bundle.traversal_names()]

@@ -106,9 +106,10 @@ def test_storage_per_image_on_real_images(gp_built: Path) -> None:
     bundle = open_bundle(gp_built, require=("features", "index"))
     names = bundle.traversal_names()
     n = sum(len(bundle.table(t)) for t in names)
-    features = sum(bundle.features_path(t).stat().st_size for t in names) / n
+    files = [p for t in names for p in bundle.features_dir(t).rglob("*") if p.is_file()]
+    features = sum(p.stat().st_size for p in files) / n
     globals_ = sum(bundle.global_path(t).stat().st_size for t in names) / n
-    print(f"\nbytes per image: features.h5 {features:.0f}, global.npy {globals_:.0f}")
+    print(f"\nbytes per image: features {features:.0f}, global.npy {globals_:.0f}")
     assert features <= 150_000
     assert globals_ <= 2048
 

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 import pytest
 
@@ -16,7 +15,7 @@ from app.domain.features.sift import SiftLocalFeatures
 from app.pipeline.mapbuild import IndexSettings, build_map
 from app.services.localizer import Localizer
 from app.storage.bundle import BundleError, MapBundle, open_bundle
-from app.storage.features import partial_path
+from app.storage.features import is_published
 from app.storage.globals import load_index, load_vocabulary
 from app.storage.tables import TraversalTable
 
@@ -84,22 +83,22 @@ def test_build_records_stages_and_meets_storage_budgets(tmp_path: Path, xfeat) -
     assert meta["global_source"] == "dense" and meta["stage"] == "complete"
     for t in ROLES:
         assert load_index(bundle.index_path(t)).ntotal == N
-        with h5py.File(bundle.features_path(t)) as f:
-            assert f[f"{t}0"]["descriptors"].dtype == np.float16
+        with bundle.feature_store(t) as store:
+            assert store.read(0).descriptors.dtype == np.float16 and len(store) == N
 
 
 def test_rebuild_is_resumable(tmp_path: Path, xfeat) -> None:  # type: ignore[no-untyped-def]
     make_bundle(tmp_path / "m")
     pilot = 2 * N  # dense-VLAD centroids: one pass over the database images first
-    first = CountingExtractor(xfeat, fail_after=pilot + N + 2)  # dies in the 2nd traversal
+    first = CountingExtractor(xfeat, fail_after=pilot + N + 3)  # dies in the 2nd traversal
     with pytest.raises(KeyboardInterrupt):
-        build_map(tmp_path / "m", progress=False, extractor=first)
+        build_map(tmp_path / "m", progress=False, extractor=first, chunk_images=2)
     bundle = open_bundle(tmp_path / "m")
-    assert bundle.features_path("a").exists() and not bundle.features_path("b").exists()
-    assert partial_path(bundle.features_path("b")).exists()
+    assert is_published(bundle.features_dir("a")) and not is_published(bundle.features_dir("b"))
+    assert len(list((bundle.features_dir("b") / "chunks").glob("*.npz"))) == 1  # 2 of 3 done
     assert "features" not in bundle.manifest.stages
     second = CountingExtractor(xfeat)  # the saved centroids spare the pilot
-    summary = build_map(tmp_path / "m", progress=False, extractor=second)
+    summary = build_map(tmp_path / "m", progress=False, extractor=second, chunk_images=2)
     assert second.calls == 3 * N - (N + 2)
     assert summary["extracted"] == {"a": 0, "b": N - 2, "q": N}
     third = CountingExtractor(xfeat)
@@ -113,8 +112,8 @@ def test_preset_round_trips_through_the_bundle(tmp_path: Path) -> None:
               settings=IndexSettings(vocab_size=16, pca_dim=8))  # fmt: skip
     bundle = open_bundle(tmp_path / "m", require=("features", "index"))
     assert bundle.manifest.feature_preset == "sift-clahe"
-    with h5py.File(bundle.features_path("a")) as f:
-        assert f.attrs["preset"] == "sift-clahe" and f["a0"]["descriptors"].shape[1] == 128
+    with bundle.feature_store("a") as store:
+        assert store.preset == "sift-clahe" and store.dim == 128
     loc = Localizer.from_bundle(bundle)
     assert loc.preset.name == "sift-clahe" and isinstance(loc.extractor, SiftLocalFeatures)
     r = loc.localize_bytes(bundle.image_path("q", 3).read_bytes())
@@ -176,3 +175,35 @@ def test_re_roling_a_traversal_relearns_the_vocabulary_only(tmp_path: Path, xfea
     assert counting.calls == N + 3 * N  # pilot on "a", then dense VLADs of every image
     meta = json.loads((tmp_path / "m" / "vocabulary" / "vocabulary.json").read_text())
     assert meta["trained_on"] == ["a"]
+
+
+def test_a_features_h5_bundle_is_converted_without_extraction(tmp_path: Path, xfeat) -> None:  # type: ignore[no-untyped-def]
+    import shutil
+
+    from app.storage.bundle import BundleIncomplete
+    from app.storage.hloc_features import export_hloc
+
+    make_bundle(tmp_path / "m")
+    build_map(tmp_path / "m", progress=False, extractor=xfeat)
+    bundle = open_bundle(tmp_path / "m")
+    stage = bundle.manifest.stages["features"]
+    before = {}
+    for t in ROLES:  # what a bundle built before the serving layout holds
+        with bundle.feature_store(t) as store:
+            before[t] = list(store.iter())
+            export_hloc(store, bundle.hloc_features_path(t))
+        shutil.rmtree(bundle.features_dir(t))
+    with pytest.raises(BundleIncomplete, match=f"run `credloc build-map {bundle.root}` once"):
+        open_bundle(tmp_path / "m", require=("features",))
+    counting = CountingExtractor(xfeat)
+    summary = build_map(tmp_path / "m", progress=False, extractor=counting)
+    assert counting.calls == 0 and summary["index"] == "up to date"
+    bundle = open_bundle(tmp_path / "m", require=("features", "index"))
+    assert bundle.manifest.stages["features"] == stage  # so cached pair records stay valid
+    for t in ROLES:
+        assert not bundle.hloc_features_path(t).exists()  # one stored copy
+        with bundle.feature_store(t) as store:
+            for (i, a), (j, b) in zip(before[t], store.iter(), strict=True):
+                assert i == j
+                np.testing.assert_array_equal(a.descriptors, b.descriptors)
+                np.testing.assert_array_equal(a.keypoints, b.keypoints)

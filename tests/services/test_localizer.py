@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from app.domain.errors import DecompressionBomb, ImageDecodeError, ImageTooLarge
 from app.domain.imageio import ImageLimits
@@ -25,6 +26,7 @@ from app.services.localizer import (
     result_to_dict,
 )
 from app.storage.bundle import MapBundle, open_bundle
+from app.storage.hloc_features import export_hloc, iter_hloc
 from app.storage.tables import TraversalTable
 
 N_PLACES = 10
@@ -234,3 +236,49 @@ def test_bundle_copy_keeps_working(built: MapBundle, tmp_path: Path) -> None:
     loc = Localizer.from_bundle(open_bundle(tmp_path / "copy", require=("features", "index")))
     r = loc.localize_image(view(8, "q"))
     assert r.winner is not None and r.winner.index == 8
+
+
+def _padded_from_hloc(bundle: MapBundle, traversal: str, h5: Path, k: int) -> tuple:
+    """The map as the localizer held it before per-image reads: features.h5, padded to k."""
+    with bundle.feature_store(traversal) as store:
+        export_hloc(store, h5)
+    ids = [str(i) for i in bundle.table(traversal).image_id]
+    sets = [f for _, f in iter_hloc(h5, ids)]
+    desc = torch.zeros((len(sets), k, sets[0].descriptor_dim), dtype=torch.float16)
+    counts = torch.tensor([min(k, len(f)) for f in sets])
+    for i, f in enumerate(sets):
+        desc[i, : counts[i]] = torch.from_numpy(f.descriptors[:k].astype(np.float16))
+    return desc, counts, [f.keypoints[:k] for f in sets]
+
+
+def test_n_kpm_per_query_is_what_the_in_memory_map_gave(
+    built: MapBundle, localizer: Localizer, tmp_path: Path
+) -> None:
+    """Candidates read on demand verify to the same n_kpm as the padded in-memory map."""
+    k = localizer.preset.max_keypoints
+    ref = {t: _padded_from_hloc(built, t, tmp_path / f"{t}.h5", k) for t in localizer.traversals}
+    cfg = localizer.config
+    compared = 0
+    for query in ("q", "a"):
+        db = [t for t in localizer.traversals if t != query]
+        for image_id in built.table(query).image_id:
+            r = localizer.localize_stored(query, str(image_id), db)
+            f = localizer.stored_features(query, str(image_id))
+            hits = localizer.retriever.retrieve(
+                localizer.stored_global(query, str(image_id)), cfg.top_n, db
+            )
+            q = torch.from_numpy(f.descriptors[: localizer.query_keypoints].astype(np.float32))
+            cand = torch.stack([ref[h.traversal][0][h.index] for h in hits])
+            counts = torch.stack([ref[h.traversal][1][h.index] for h in hits])
+            matches = localizer.matcher.match_batch(q, cand, counts)
+            order = sorted(range(len(hits)), key=lambda i: (-len(matches[i]), -hits[i].score))
+            expected = {}
+            for i in order[: cfg.n_verify]:
+                if len(matches[i]) >= cfg.min_putative:
+                    m, kp = matches[i], ref[hits[i].traversal][2][hits[i].index]
+                    v = localizer.verifier.verify(f.keypoints[m.query_idx], kp[m.map_idx])
+                    expected[(hits[i].traversal, hits[i].index)] = v.n_inliers
+            got = {(c.traversal, c.index): c.n_kpm for c in r.candidates}
+            assert got == expected, image_id
+            compared += len(got)
+    assert compared >= 2 * N_PLACES  # most queries verify at least one candidate

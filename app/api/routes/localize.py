@@ -22,7 +22,7 @@ EXAMPLE = {
                     "bounds_m": {"0.68": 0.9, "0.95": 2.1, "0.997": 7.5},
                     "gmm": [{"weight": 0.9, "mean": [0.1, 0.0], "covariance": [[0.5, 0.0], [0.0, 0.2]]}]},
     "error_model_version": "v20261213T012200Z-3fa2c1",
-    "timings_ms": {"decode": 3.1, "extract": 82.0, "retrieve": 0.4, "match": 9.8, "verify": 12.5,
+    "timings_ms": {"decode": 3.1, "extract": 82.0, "retrieve": 0.4, "read": 0.6, "match": 9.8, "verify": 12.5,
                    "uncertainty": 0.1, "total": 108.4},
 }  # fmt: skip
 

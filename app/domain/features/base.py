@@ -33,7 +33,7 @@ class LocalFeatureSet:
         (width, height) of the working image the keypoints refer to (hloc order).
     dense : (M, D) float32 or None
         Descriptors on a regular grid over the whole image, when asked for and the
-        extractor has them: the input of dense VLAD. Never stored in features.h5.
+        extractor has them: the input of dense VLAD. Never stored with the map.
     """
 
     keypoints: F32

@@ -26,7 +26,7 @@ class FeaturePreset:
     ----------
     extractor : {"xfeat", "sift"}
     max_keypoints
-        Keypoints per map image (what is stored in features.h5).
+        Keypoints per map image (what the map stores per image).
     query_max_keypoints
         Keypoints per query image; the matching cost is linear in it.
     long_side

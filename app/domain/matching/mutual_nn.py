@@ -14,6 +14,8 @@ float16 forms. Float32 is also exact: half precision changed ~1 % of the matches
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
@@ -43,6 +45,16 @@ class MutualNNMatcher:
         if q.shape[0] == 0:
             return [_empty() for _ in sizes]
         return [self._match_one(q, m[c, :k]) if k else _empty() for c, k in enumerate(sizes)]
+
+    @torch.inference_mode()
+    def match_each(
+        self, query: torch.Tensor, candidates: Sequence[torch.Tensor]
+    ) -> list[PairMatches]:
+        """Match (Nq, D) against each (K_c, D) candidate (any K_c, float16 or float32)."""
+        q = torch.as_tensor(query).to(torch.float32)
+        if q.shape[0] == 0:
+            return [_empty() for _ in candidates]
+        return [self._match_one(q, m) if m.shape[0] else _empty() for m in candidates]
 
     def _match_one(self, q: torch.Tensor, m: torch.Tensor) -> PairMatches:
         sim = torch.mm(q, m.to(torch.float32).T)  # (Nq, K)
