@@ -200,7 +200,7 @@ def serve_and_measure(bundle: MapBundle, images: list[bytes], warmup: list[bytes
         startup = time.perf_counter() - t0
         rss_ready = peak_rss_mb(proc.pid)
         with httpx.Client(timeout=120) as c:
-            for data in warmup:  # torch / oneDNN kernels, not the measured queries' candidates
+            for data in warmup:  # torch / oneDNN kernels
                 c.post(f"{url}/v1/localize", files={"image": ("q.jpg", data, "image/jpeg")})
         result = passes(url, images, bundle)
         return {"startup_s": startup, "rss_ready_mb": rss_ready, "rss_peak_mb": peak_rss_mb(proc.pid),
@@ -248,8 +248,8 @@ def main() -> None:
     print(f"big map ready at {big.root} ({time.perf_counter() - t0:.0f} s)", flush=True)
     small = open_bundle(args.src, require=("features", "index"))
     query = args.queries or (small.traversal_names("query") or small.traversal_names())[0]
-    images = query_bytes(small, query, (640, 480), args.n + 5)
-    warmup, images = images[:5], images[5:]
+    images = query_bytes(small, query, (640, 480), args.n)
+    warmup = images[:5]  # the cold pass evicts the feature files after it
     bundles = {"small": small, "big": big}
     results = {k: serve_and_measure(b, images, warmup) for k, b in bundles.items()}
     report(results, bundles, len(images), query)

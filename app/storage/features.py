@@ -113,6 +113,9 @@ class FeatureStore:
         self.image_sizes: IntArray = table["image_size"]
         self.data_path = directory / str(meta["data"])
         self._fd = -1
+        self._reading = 0  # reads in flight: close() waits for them (a freed fd is reused)
+        self._closing = False
+        self._fd_lock = threading.Lock()
         self._fd = os.open(self.data_path, os.O_RDONLY)
         self._index: dict[str, int] | None = None
 
@@ -178,9 +181,14 @@ class FeatureStore:
         return len(self.counts)
 
     def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
+        """Close the data file once the reads in flight are done; later reads fail."""
+        if self._fd < 0:
+            return
+        with self._fd_lock:
+            self._closing = True
+            if self._reading == 0 and self._fd >= 0:
+                os.close(self._fd)
+                self._fd = -1
 
     def __enter__(self) -> FeatureStore:
         return self
@@ -217,12 +225,23 @@ class FeatureStore:
         kp = np.empty((n, 2), np.float32)
         desc = np.empty((n, self.dim), self.dtype)
         scores = np.empty(n, np.float16)
-        if n == count:  # the whole record: one read
-            self._pread([kp, desc, scores], base)
-        else:  # the first n rows of each block
-            self._pread([kp], base)
-            self._pread([desc], base + 8 * count)
-            self._pread([scores], base + count * (8 + self.dim * self.dtype.itemsize))
+        with self._fd_lock:
+            if self._closing:
+                raise FeatureFileError(f"{self.data_path}: read after close")
+            self._reading += 1
+        try:
+            if n == count:  # the whole record: one read
+                self._pread([kp, desc, scores], base)
+            else:  # the first n rows of each block
+                self._pread([kp], base)
+                self._pread([desc], base + 8 * count)
+                self._pread([scores], base + count * (8 + self.dim * self.dtype.itemsize))
+        finally:
+            with self._fd_lock:
+                self._reading -= 1
+                if self._closing and self._reading == 0 and self._fd >= 0:
+                    os.close(self._fd)
+                    self._fd = -1
         return LocalFeatureSet(kp, desc, scores.astype(np.float32), self.image_sizes[row])
 
     def _pread(self, arrays: list[np.ndarray], offset: int) -> None:

@@ -137,6 +137,23 @@ def test_republish_reuses_published_images_and_keeps_open_readers_working(
     reader.close()
 
 
+def test_close_waits_for_reads_in_flight_and_refuses_later_ones(
+    rng: np.random.Generator, tmp_path: Path
+) -> None:
+    w = writer(tmp_path / "features", ["a"])
+    write_all(w, [feats(rng, 5)])
+    w.publish()
+    store = FeatureStore.open(tmp_path / "features", PRESET)
+    store._reading += 1  # a read in flight on another thread
+    store.close()
+    assert store._fd >= 0  # still open for it: a closed fd number could be reused by now
+    store._reading -= 1
+    store.close()
+    assert store._fd < 0
+    with pytest.raises(FeatureFileError, match="read after close"):
+        store.read(0)
+
+
 def test_open_refuses_what_it_cannot_serve(rng: np.random.Generator, tmp_path: Path) -> None:
     d = tmp_path / "t" / "features"
     with pytest.raises(FeatureFileError, match="no published features"):
