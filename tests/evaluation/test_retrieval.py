@@ -146,14 +146,13 @@ def test_min_inliers_default_is_above_chance_inliers(gp_built: Path) -> None:
 def chance_inliers(loc: Localizer, q: str, i: int, d: str, rows: np.ndarray) -> list[int]:
     """Inliers of the query image (q, i) against map rows of d, as the localizer verifies."""
     query = loc.stored_features(q, str(loc.tables[q].image_id[i]))
-    tf = loc.features[d]
-    matches = loc.matcher.match_batch(
+    cands = [loc.map_features(d, int(r)) for r in rows]
+    matches = loc.matcher.match_each(
         torch.from_numpy(query.descriptors.astype(np.float32)),
-        tf.descriptors[torch.from_numpy(rows)],
-        torch.from_numpy(tf.counts[rows]),
+        [torch.from_numpy(c.descriptors) for c in cands],
     )
     return [
-        loc.verifier.verify(query.keypoints[m.query_idx], tf.keypoints[r][m.map_idx]).n_inliers
-        for r, m in zip(rows, matches, strict=True)
+        loc.verifier.verify(query.keypoints[m.query_idx], c.keypoints[m.map_idx]).n_inliers
+        for c, m in zip(cands, matches, strict=True)
         if len(m) >= loc.config.min_putative
     ]

@@ -7,6 +7,7 @@ A :class:`Matcher` turns descriptors into putative correspondences; a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -41,7 +42,7 @@ class PairMatches:
 
 
 class Matcher(Protocol):
-    """Match one query against C candidates in one call.
+    """Match one query against C candidates in one call (padded, or one tensor each).
 
     ``query`` is (Nq, D); ``candidates`` (C, K, D) padded with zero rows, ``counts``
     (C,) the valid rows of each. Returns one :class:`PairMatches` per candidate.
@@ -50,6 +51,12 @@ class Matcher(Protocol):
     def match_batch(
         self, query: torch.Tensor, candidates: torch.Tensor, counts: torch.Tensor
     ) -> list[PairMatches]: ...
+
+    def match_each(
+        self, query: torch.Tensor, candidates: Sequence[torch.Tensor]
+    ) -> list[PairMatches]:
+        """The same against unpadded (K_c, D) candidates, one tensor each."""
+        ...
 
 
 @dataclass(frozen=True, slots=True)

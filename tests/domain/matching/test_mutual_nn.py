@@ -78,10 +78,19 @@ def test_batched_with_padding_equals_each_pair(rng: np.random.Generator) -> None
             torch.from_numpy(q), torch.from_numpy(padded), torch.tensor(sizes)
         )
         assert len(batch) == len(sizes)
+        each = MutualNNMatcher(thr).match_each(
+            torch.from_numpy(q), [torch.from_numpy(x.astype(np.float16)) for x in cands]
+        )
         for c, x in enumerate(cands):
             expected = brute_force_mnn(q, x, thr) if len(x) else set()
             assert _pairs(batch[c]) == expected
             assert np.all(batch[c].map_idx < max(sizes[c], 1))
+            # unpadded fp16 candidates, as the localizer reads them: the fp16 rows match alike
+            half = MutualNNMatcher(thr).match_batch(
+                torch.from_numpy(q), torch.from_numpy(padded.astype(np.float16)[c : c + 1]),
+                torch.tensor([sizes[c]]),
+            )[0]  # fmt: skip
+            assert _pairs(each[c]) == _pairs(half)
 
 
 def test_empty_inputs() -> None:
