@@ -184,7 +184,7 @@ def build_keeping_vocabulary(run: _Build, t0: float) -> dict[str, Any]:
     run.settings = recorded_settings(bundle, run.settings)  # index new ones as the others
     todo = stale_globals(bundle)
     counts = extract_features(run, vocab.centroids if run.dense else None, raw_for=set(todo))
-    _record_features(run)
+    _record_features(run, counts)
     fit = {
         t: vocabulary_fit(run, vocab, t) for t in todo if t not in vocab.meta.get("trained_on", [])
     }
