@@ -95,7 +95,8 @@ def cmd_build_map(args: argparse.Namespace) -> int:
 
     settings = IndexSettings(index_kind=args.index_kind)
     summary = build_map(Path(args.bundle), preset=args.preset, settings=settings,
-                        progress=not args.quiet, keep_vocabulary=args.keep_vocabulary)  # fmt: skip
+                        progress=not args.quiet, keep_vocabulary=args.keep_vocabulary,
+                        scheduler=args.scheduler, n_workers=args.workers)  # fmt: skip
     for t, fit in summary.get("vocabulary_fit", {}).items():
         print(f"{t}: {fit['message']}", file=sys.stderr)
     return 0
@@ -426,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the vocabulary and PCA: extract and index only traversals without "
                    "global descriptors from it (the others' indexes and records stay valid)")  # fmt: skip
     s.add_argument("--quiet", action="store_true")
+    _batch_args(s)
     s.set_defaults(func=cmd_build_map)
 
     s = sub.add_parser("export-features",

@@ -6,7 +6,8 @@ Stages, each recorded in the manifest when complete:
     Every image of every traversal through :func:`app.domain.imageio.load_image`
     and the preset's extractor into ``traversals/<t>/features/``, the serving layout
     of :mod:`app.storage.features`: chunks of ``chunk_images`` images, each written
-    atomically, then one publish per traversal. Resumable: images already published
+    atomically by a cluster task (``app/pipeline/extraction.py``; in this process
+    when an extractor object is given), then one publish per traversal. Resumable: images already published
     or in a chunk are skipped, so a killed build continues where it stopped. A
     bundle from before that layout (``features.h5``) is converted, not re-extracted,
     and its features.h5 removed (one stored copy; ``credloc export-features`` writes
@@ -32,6 +33,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterator, Sequence
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -46,6 +48,8 @@ from app.domain.features.vlad import VladVocabulary, learn_centroids, learn_pca,
 from app.domain.imageio import ImageLimits, load_image
 from app.domain.retrieval.faiss_index import build_index
 from app.domain.threads import configure_torch_threads
+from app.pipeline.cluster import BatchCluster, batch_cluster
+from app.pipeline.extraction import extraction_tasks, fold_raw_chunks
 from app.storage.bundle import BundleError, MapBundle, open_bundle
 from app.storage.feature_writer import FeatureStoreWriter
 from app.storage.features import FeatureFileError
@@ -97,6 +101,7 @@ class _Build:
         self.progress, self.device, self.limits = progress, device, limits
         self._extractor = extractor
         self.dense = preset.global_source == "dense"
+        self.cluster: BatchCluster | None = None  # extraction tasks go here when set
 
     @property
     def extractor(self) -> LocalFeatures:
@@ -157,6 +162,9 @@ def build_map(
     extractor: LocalFeatures | None = None,
     chunk_images: int = FEATURE_CHUNK,
     keep_vocabulary: bool = False,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    cluster: BatchCluster | None = None,
 ) -> dict[str, Any]:
     """Build (or finish building) a map bundle's features and indexes.
 
@@ -173,7 +181,10 @@ def build_map(
     rebuild_index
         Recompute the index stage even when a matching one is recorded.
     extractor
-        Use this extractor instead of the preset's (tests count calls with it).
+        Use this extractor instead of the preset's, in this process (tests count calls
+        with it). Without one, extraction runs as tasks (``app/pipeline/extraction.py``)
+        on ``cluster``, the Dask ``scheduler`` given, or an embedded LocalCluster of
+        ``n_workers`` (default: one per core), started only when there is work.
     chunk_images
         Images per feature chunk (written atomically; a kill loses at most one).
     keep_vocabulary
@@ -197,12 +208,15 @@ def build_map(
         bundle.update_manifest(feature_preset=p.name)
     run = _Build(bundle, p, settings or IndexSettings(), progress, extractor, device, limits,
                  chunk_images)  # fmt: skip
-    if keep_vocabulary:
-        from app.pipeline.incremental import build_keeping_vocabulary
+    with ExitStack() as stack:
+        if extractor is None:
+            run.cluster = cluster or stack.enter_context(batch_cluster(scheduler, n_workers))
+        if keep_vocabulary:
+            from app.pipeline.incremental import build_keeping_vocabulary
 
-        return build_keeping_vocabulary(run, t0)
-    centroids = dense_centroids(run, rebuild_index) if run.dense else None
-    counts = extract_features(run, centroids)
+            return build_keeping_vocabulary(run, t0)
+        centroids = dense_centroids(run, rebuild_index) if run.dense else None
+        counts = extract_features(run, centroids)
     _record_features(run, counts)
     index_ran = build_index_stage(run, centroids, rebuild_index)
     return {
@@ -249,6 +263,7 @@ def extract_features(
         raw: set[int] = set()
         if centroids is not None and (raw_for is None or t in raw_for):
             with _cache(run, t, centroids) as cache:
+                fold_raw_chunks(run.bundle, t, cache, vocabulary_id(centroids))  # a killed run's
                 raw = set(np.flatnonzero(~cache.done()).tolist())
         todo[t] = (writer, sparse, raw)
     total = sum(len(run.bundle.table(t)) for t in todo)
@@ -256,13 +271,42 @@ def extract_features(
     result = {t: (0, len(run.bundle.table(t)) - len(s)) for t, (_, s, _) in todo.items()}
     with tqdm(total=total, initial=total - remaining, desc="features", unit="img",
               disable=not run.progress or remaining == 0) as bar:  # fmt: skip
+        if run.cluster is not None:
+            result.update(_extract_on_cluster(run, todo, centroids, bar))
         for t, (writer, sparse, raw) in todo.items():
-            if sparse or raw:
+            if run.cluster is None and (sparse or raw):
                 result[t] = _extract_traversal(run, t, writer, sparse, raw, centroids, bar)
             if not writer.up_to_date():
                 writer.publish()
             _drop_hloc(run.bundle, t)
     return result
+
+
+def _extract_on_cluster(
+    run: _Build,
+    todo: dict[str, tuple[FeatureStoreWriter, set[int], set[int]]],
+    centroids: np.ndarray | None,
+    bar: tqdm,
+) -> dict[str, tuple[int, int]]:
+    """Extract ``todo`` as cluster tasks (chunks of ``run.chunk_images``), fold the raw
+    VLAD chunks into each traversal's cache; {traversal: (extracted, skipped)}."""
+    assert run.cluster is not None
+    vocab = vocabulary_id(centroids) if centroids is not None else None
+    tasks = [task for t, (_, sparse, raw) in todo.items()
+             for task in extraction_tasks(run.bundle, t, run.preset, sparse, raw, vocab,
+                                          run.chunk_images, run.device, run.limits)]  # fmt: skip
+    images = {task.label: len(set(task.args[2]) | set(task.args[3])) for task in tasks}
+
+    def advance(_: int, __: int, label: str) -> None:  # the bar counts images, as the loop's
+        bar.update(images.pop(label, 0))
+
+    run.cluster.run(tasks, advance)
+    for t, (_, _, raw) in todo.items():
+        if raw and centroids is not None:
+            with _cache(run, t, centroids) as cache:
+                fold_raw_chunks(run.bundle, t, cache, vocab or "")
+    return {t: (len(sparse), len(run.bundle.table(t)) - len(sparse))
+            for t, (_, sparse, _) in todo.items()}  # fmt: skip
 
 
 def _convert_hloc(run: _Build, traversal: str, writer: FeatureStoreWriter) -> None:

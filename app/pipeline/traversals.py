@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from app.domain.error_model.config import ErrorModelConfig
-from app.pipeline.cluster import Progress, batch_cluster
+from app.pipeline.cluster import BatchCluster, Progress, batch_cluster
 from app.pipeline.mapbuild import build_map
 from app.pipeline.modelbuild import commit_models
 from app.pipeline.pairs import PAIR_CHUNK_ROWS
@@ -94,7 +94,7 @@ def add_traversal(
     bundle = open_bundle(bundle_root, require=("features", "index"))
     store = ErrorModelStore(bundle.error_models_dir)
     seconds: dict[str, float] = {}
-    with store.writer_lock():
+    with store.writer_lock(), batch_cluster(scheduler, n_workers) as cluster:
         if name in served_traversals(bundle):
             raise TraversalChangeError(f"{bundle.root}: traversal {name!r} is already served")
         if name not in bundle.traversal_names():
@@ -108,14 +108,14 @@ def add_traversal(
             )
         seconds["import"] = round(time.perf_counter() - t0, 2)
         t = time.perf_counter()
-        built = build_map(bundle.root, progress=False, keep_vocabulary=True)
+        built = build_map(bundle.root, progress=False, keep_vocabulary=True, cluster=cluster)
         seconds["map"] = round(time.perf_counter() - t, 2)
         bundle = open_bundle(bundle.root)
         if bundle.info(name).role == "pending":
             bundle.set_role(name, "database")
         t = time.perf_counter()
         result = _publish(bundle, {"kind": "add", "traversal": name}, config, self_check,
-                          scheduler, n_workers, progress, pair_chunk)  # fmt: skip
+                          cluster, progress, pair_chunk)  # fmt: skip
         seconds["models"] = round(time.perf_counter() - t, 2)
     return {"traversal": name, "n_images": bundle.info(name).n_images, "map": built,
             "error_models": result, "map_version": result["map_version"],
@@ -136,7 +136,7 @@ def retire_traversal(
     t0 = time.perf_counter()
     bundle = open_bundle(bundle_root, require=("features", "index"))
     store = ErrorModelStore(bundle.error_models_dir)
-    with store.writer_lock():
+    with store.writer_lock(), batch_cluster(scheduler, n_workers) as cluster:
         served = served_traversals(bundle)
         role = bundle.info(name).role if name in bundle.traversal_names() else None
         if role not in ("database", "retired") or (role == "retired" and name not in served):
@@ -149,7 +149,7 @@ def retire_traversal(
         if role == "database":
             bundle.set_role(name, "retired")
         result = _publish(bundle, {"kind": "retire", "traversal": name}, config, self_check,
-                          scheduler, n_workers, progress, PAIR_CHUNK_ROWS)  # fmt: skip
+                          cluster, progress, PAIR_CHUNK_ROWS)  # fmt: skip
     return {"traversal": name, "error_models": result, "map_version": result["map_version"],
             "seconds": {"total": round(time.perf_counter() - t0, 2)}}  # fmt: skip
 
@@ -159,11 +159,9 @@ def _publish(
     change: dict[str, Any],
     config: ErrorModelConfig | None,
     self_check: bool,
-    scheduler: str | None,
-    n_workers: int | None,
+    cluster: BatchCluster,
     progress: StageProgress | None,
     pair_chunk: int,
 ) -> dict[str, Any]:
     cv = progress("cross-validation") if progress is not None else None
-    with batch_cluster(scheduler, n_workers) as cluster:
-        return commit_models(bundle, config, cv, self_check, True, 1, cluster, pair_chunk, change)
+    return commit_models(bundle, config, cv, self_check, True, 1, cluster, pair_chunk, change)

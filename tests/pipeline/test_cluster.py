@@ -217,25 +217,53 @@ def _kill_when_busy(cluster: DaskCluster, victim: str, build: subprocess.Popen[s
     return False
 
 
-def test_a_real_cluster_builds_the_same_models_even_when_a_worker_dies(
+def images_only(bundle_dir: Path, out: Path) -> Path:
+    """A copy of a bundle as ``credloc import`` leaves it: manifest, tables, images."""
+    out.mkdir(parents=True)
+    shutil.copy(bundle_dir / "manifest.json", out / "manifest.json")
+    for t in open_bundle(bundle_dir).traversal_names():
+        shutil.copytree(bundle_dir / "traversals" / t / "images", out / "traversals" / t / "images")
+        shutil.copy(
+            bundle_dir / "traversals" / t / "images.csv", out / "traversals" / t / "images.csv"
+        )
+    open_bundle(out).update_manifest(stages={}, feature_preset=None)
+    return out
+
+
+def assert_same_map(a: Path, b: Path) -> None:
+    """Every traversal's local features (record by record) and global descriptors equal."""
+    ba, bb = open_bundle(a), open_bundle(b)
+    assert ba.traversal_names() == bb.traversal_names()
+    for t in ba.traversal_names():
+        np.testing.assert_array_equal(np.load(ba.global_path(t)), np.load(bb.global_path(t)))
+        with ba.feature_store(t) as fa, bb.feature_store(t) as fb:
+            assert len(fa) == len(fb) == len(ba.table(t))
+            for row in range(len(fa)):
+                x, y = fa.read(row), fb.read(row)
+                np.testing.assert_array_equal(x.keypoints, y.keypoints)
+                np.testing.assert_array_equal(x.descriptors, y.descriptors)
+
+
+def test_a_real_cluster_builds_the_same_map_and_models_even_when_a_worker_dies(
     dask_cluster: DaskCluster, tiny: Path, sim_tiny_map: Path, tmp_path: Path
 ) -> None:
-    # the whole build through the cluster: bit-identical to the embedded one
-    proc = credloc("build-error-models", str(tiny), "--no-self-check",
-                   "--scheduler", dask_cluster.address)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+    # the whole build from images through the cluster: bit-identical to the embedded one
+    fresh = images_only(sim_tiny_map, tmp_path / "fresh")
+    for command in (["build-map", str(fresh), "--quiet"],
+                    ["build-error-models", str(fresh), "--no-self-check"]):  # fmt: skip
+        proc = credloc(*command, "--scheduler", dask_cluster.address)
+        assert proc.returncode == 0, proc.stderr
+    assert_same_map(fresh, sim_tiny_map)
     reference = pair_files(sim_tiny_map)
-    runs = pair_files(tiny)
+    runs = pair_files(fresh)
     assert runs.keys() == reference.keys()
     for name in runs:
         assert_runs_equal(runs[name], reference[name])
-    assert current_models(tiny) == current_models(sim_tiny_map)
+    assert current_models(fresh) == current_models(sim_tiny_map)
 
-    # again from scratch in small chunks; one worker SIGKILLed while it runs a pair task
-    again = tmp_path / "again"
-    shutil.copytree(tiny, again, ignore=shutil.ignore_patterns("records"))
+    # the cross-validation again in small chunks; a worker SIGKILLed while it runs a task
     build = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "build-error-models", str(again), "--no-self-check",
+        [sys.executable, "-m", "app.cli", "build-error-models", str(tiny), "--no-self-check",
          "--scheduler", dask_cluster.address, "--pair-chunk", "1"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -244,6 +272,6 @@ def test_a_real_cluster_builds_the_same_models_even_when_a_worker_dies(
     assert killed, "the build finished before a worker could be killed mid-task"
     assert build.returncode == 0, err
     assert dask_cluster.procs["worker0"].poll() is not None  # really gone
-    for name, run in pair_files(again).items():
+    for name, run in pair_files(tiny).items():
         assert_runs_equal(run, reference[name])
-    assert current_models(again) == current_models(sim_tiny_map)
+    assert current_models(tiny) == current_models(sim_tiny_map)
