@@ -48,7 +48,7 @@ from app.domain.features.vlad import VladVocabulary, learn_centroids, learn_pca,
 from app.domain.imageio import ImageLimits, load_image
 from app.domain.retrieval.faiss_index import build_index
 from app.domain.threads import configure_torch_threads
-from app.pipeline.cluster import BatchCluster, batch_cluster
+from app.pipeline.cluster import BatchCluster, Progress, batch_cluster
 from app.pipeline.extraction import extraction_tasks, fold_raw_chunks
 from app.storage.bundle import BundleError, MapBundle, open_bundle
 from app.storage.feature_writer import FeatureStoreWriter
@@ -102,6 +102,7 @@ class _Build:
         self._extractor = extractor
         self.dense = preset.global_source == "dense"
         self.cluster: BatchCluster | None = None  # extraction tasks go here when set
+        self.on_progress: Progress | None = None  # (done, total, item) of those tasks
 
     @property
     def extractor(self) -> LocalFeatures:
@@ -165,6 +166,7 @@ def build_map(
     scheduler: str | None = None,
     n_workers: int | None = None,
     cluster: BatchCluster | None = None,
+    on_progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Build (or finish building) a map bundle's features and indexes.
 
@@ -187,6 +189,8 @@ def build_map(
         ``n_workers`` (default: one per core), started only when there is work.
     chunk_images
         Images per feature chunk (written atomically; a kill loses at most one).
+    on_progress
+        Called with (done, total, item) as extraction tasks finish (a job's progress).
     keep_vocabulary
         Keep the bundle's vocabulary and PCA (even if the database traversals changed):
         only traversals without global descriptors from it are extracted and indexed,
@@ -208,6 +212,7 @@ def build_map(
         bundle.update_manifest(feature_preset=p.name)
     run = _Build(bundle, p, settings or IndexSettings(), progress, extractor, device, limits,
                  chunk_images)  # fmt: skip
+    run.on_progress = on_progress
     with ExitStack() as stack:
         if extractor is None:
             run.cluster = cluster or stack.enter_context(batch_cluster(scheduler, n_workers))
@@ -297,8 +302,10 @@ def _extract_on_cluster(
                                           run.chunk_images, run.device, run.limits)]  # fmt: skip
     images = {task.label: len(set(task.args[2]) | set(task.args[3])) for task in tasks}
 
-    def advance(_: int, __: int, label: str) -> None:  # the bar counts images, as the loop's
+    def advance(done: int, total: int, label: str) -> None:  # the bar counts images
         bar.update(images.pop(label, 0))
+        if run.on_progress is not None:
+            run.on_progress(done, total, label)
 
     run.cluster.run(tasks, advance)
     for t, (_, _, raw) in todo.items():

@@ -108,7 +108,13 @@ def add_traversal(
             )
         seconds["import"] = round(time.perf_counter() - t0, 2)
         t = time.perf_counter()
-        built = build_map(bundle.root, progress=False, keep_vocabulary=True, cluster=cluster)
+        built = build_map(
+            bundle.root,
+            progress=False,
+            keep_vocabulary=True,
+            cluster=cluster,
+            on_progress=progress("features") if progress is not None else None,
+        )
         seconds["map"] = round(time.perf_counter() - t, 2)
         bundle = open_bundle(bundle.root)
         if bundle.info(name).role == "pending":
