@@ -207,3 +207,22 @@ def test_a_features_h5_bundle_is_converted_without_extraction(tmp_path: Path, xf
                 assert i == j
                 np.testing.assert_array_equal(a.descriptors, b.descriptors)
                 np.testing.assert_array_equal(a.keypoints, b.keypoints)
+
+
+def test_keep_vocabulary_needs_a_vocabulary_to_keep(tmp_path: Path) -> None:
+    from app.storage.bundle import BundleIncomplete
+
+    make_bundle(tmp_path / "m")
+    with pytest.raises(BundleIncomplete, match="no vocabulary to keep"):
+        build_map(tmp_path / "m", progress=False, keep_vocabulary=True)
+
+
+def test_keep_vocabulary_indexes_only_what_it_lacks(tmp_path: Path, xfeat) -> None:  # type: ignore[no-untyped-def]
+    make_bundle(tmp_path / "m")
+    build_map(tmp_path / "m", progress=False, extractor=xfeat)
+    before = {t: (tmp_path / "m" / "traversals" / t / "global.npy").read_bytes() for t in ROLES}
+    counting = CountingExtractor(xfeat)
+    summary = build_map(tmp_path / "m", progress=False, extractor=counting, keep_vocabulary=True)
+    assert counting.calls == 0 and summary["index"] == {"kept_vocabulary": True, "indexed": []}
+    after = {t: (tmp_path / "m" / "traversals" / t / "global.npy").read_bytes() for t in ROLES}
+    assert after == before
