@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+from collections.abc import Iterator
 
 import torch
 from threadpoolctl import ThreadpoolController
@@ -63,3 +64,25 @@ def single_threaded() -> None:
     configure_torch_threads(1)
     limit_blas_threads()
     cv2.setNumThreads(1)
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """torch, every BLAS and OpenMP on one thread inside the block, restored after.
+
+    The build's own numeric steps (the vocabulary pilot, k-means, PCA, projections,
+    index construction) run inside it, so they give the same bits in any process:
+    a client started from a shell, from a test, or with the single-thread environment
+    a Dask nanny leaves behind (OMP/OPENBLAS/MKL_NUM_THREADS=1) alike. (A 2-thread
+    SVD and a 1-thread one round differently; HNSW construction is not deterministic
+    on several threads at all.)
+    """
+    from threadpoolctl import threadpool_limits
+
+    before = torch.get_num_threads()
+    with threadpool_limits(limits=1):
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)

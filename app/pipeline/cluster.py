@@ -34,6 +34,13 @@ from dataclasses import dataclass
 from typing import Any
 
 log = logging.getLogger("credloc.cluster")
+#: what distributed.nanny.pre-spawn-environ sets for its workers (one thread each)
+_NANNY_ENV = (
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MALLOC_TRIM_THRESHOLD_",
+)
 
 #: (done, total, item): what the CLI turns into a tqdm bar or JSON progress lines
 Progress = Callable[[int, int, str], None]
@@ -190,9 +197,17 @@ def _connect(scheduler: str | None, n_workers: int) -> tuple[Any, Any]:
         workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         log.info("batch work on %s (%d workers now)", scheduler, workers)
         return client, None
-    cluster = LocalCluster(
-        n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
-        silence_logs=logging.ERROR,
-    )  # fmt: skip
+    kept = {k: os.environ.get(k) for k in _NANNY_ENV}
+    try:
+        cluster = LocalCluster(
+            n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )  # fmt: skip
+    finally:  # the nanny sets them in this process to spawn its workers, and leaves them
+        for k, v in kept.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     log.info("batch work on an embedded LocalCluster of %d workers", n_workers)
     return Client(cluster, set_as_default=False), cluster

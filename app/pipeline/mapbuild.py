@@ -47,7 +47,7 @@ from app.domain.features.presets import DEFAULT_PRESET, FeaturePreset, get_prese
 from app.domain.features.vlad import VladVocabulary, learn_centroids, learn_pca, vlad
 from app.domain.imageio import ImageLimits, load_image
 from app.domain.retrieval.faiss_index import build_index
-from app.domain.threads import configure_torch_threads
+from app.domain.threads import configure_torch_threads, one_thread
 from app.pipeline.cluster import BatchCluster, Progress, batch_cluster
 from app.pipeline.extraction import extraction_tasks, fold_raw_chunks
 from app.storage.bundle import BundleError, MapBundle, open_bundle
@@ -220,10 +220,12 @@ def build_map(
             from app.pipeline.incremental import build_keeping_vocabulary
 
             return build_keeping_vocabulary(run, t0)
-        centroids = dense_centroids(run, rebuild_index) if run.dense else None
+        with one_thread():  # the vocabulary is the same bits in any process (domain/threads)
+            centroids = dense_centroids(run, rebuild_index) if run.dense else None
         counts = extract_features(run, centroids)
     _record_features(run, counts)
-    index_ran = build_index_stage(run, centroids, rebuild_index)
+    with one_thread():
+        index_ran = build_index_stage(run, centroids, rebuild_index)
     return {
         "preset": p.name,
         "extracted": {t: c[0] for t, c in counts.items()},
