@@ -4,7 +4,8 @@
         [--traversals 9] [--n 60] [--queries TRAVERSAL]
 
 Makes ``BIG`` (once; a rerun reuses it) by tiling the built map ``BUILT`` and then
-serves each map in turn with ``credloc serve`` (uvicorn, loopback) and prints:
+serves it and the small reference map with ``credloc serve`` (uvicorn, loopback),
+each query sent to one then the other (same machine load for both), and prints:
 start-up to ``/readyz``, peak RSS (VmHWM), ``/v1/localize`` p50 / p95 with the
 page cache cold (the map's feature files evicted with ``posix_fadvise``) and warm
 (the same queries again), the retrieve and read stages per query from the replies'
@@ -18,6 +19,11 @@ descriptors with a little noise so the tiles are not exact ties). Big traversals
 past the L real ones get a copy of their base's error model. Image files are not
 copied (a replica never reads map images). The answers are not an accuracy figure:
 they are timed on a map 127k images large whose records have real sizes.
+
+The small reference is ``BUILT`` itself when it has as many database traversals as
+the big map; otherwise ``BIG-small``, the same tiling with each traversal as long as
+its base, so both maps give a query the same number of candidates (top-n of each
+traversal) and differ only in how many images each traversal holds.
 
 Both maps are served with ``CREDLOC_LOCALIZER__FEATURE_CACHE_MB=0`` so every
 candidate is read from the feature files (the cache would otherwise serve the
@@ -59,19 +65,25 @@ TILE_SHIFT_M = 2000.0
 CHUNK = 512
 
 
-def plan(src: MapBundle, images: int, traversals: int) -> list[tuple[str, str, int]]:
-    """(big name, base traversal, n_images) per big traversal; sizes sum to ``images``."""
+def plan(src: MapBundle, images: int | None, traversals: int) -> list[tuple[str, str, int]]:
+    """(name, base traversal, n_images) per traversal; sizes sum to ``images``.
+
+    ``images`` None: each traversal as long as its base (the small reference map).
+    """
     bases = src.traversal_names("database")
-    sizes = [images // traversals + (k < images % traversals) for k in range(traversals)]
+    if images is None:
+        sizes = [len(src.table(bases[k % len(bases)])) for k in range(traversals)]
+    else:
+        sizes = [images // traversals + (k < images % traversals) for k in range(traversals)]
     return [(b if k < len(bases) else f"{b}~{k}", b, n)
             for k, n in enumerate(sizes) for b in [bases[k % len(bases)]]]  # fmt: skip
 
 
-def make_big(src_root: Path, out: Path, images: int, traversals: int) -> MapBundle:
+def make_big(src_root: Path, out: Path, images: int | None, traversals: int) -> MapBundle:
     src = open_bundle(src_root, require=("features", "index"))
     if (out / "READY").is_file():
         return open_bundle(out, require=("features", "index"))
-    big = MapBundle.create(out, f"{src.manifest.name}-x{images}", overwrite=True,
+    big = MapBundle.create(out, f"{src.manifest.name}-x{images or 'base'}", overwrite=True,
                            source={"kind": "bigmap-tiled", "from": str(src_root), "images": images},
                            camera=src.manifest.camera, geodetic_origin=src.manifest.geodetic_origin)  # fmt: skip
     big.update_manifest(feature_preset=src.manifest.feature_preset)
@@ -169,25 +181,8 @@ def disk_per_image(bundle: MapBundle) -> dict[str, float]:
     }
 
 
-def passes(url: str, images: list[bytes], bundle: MapBundle) -> dict[str, list[dict]]:
-    out: dict[str, list[dict]] = {}
-    with httpx.Client(timeout=120) as c:
-        for name in ("cold", "warm"):
-            if name == "cold":
-                evict(bundle)
-            rows = []
-            for data in images:
-                t = time.perf_counter()
-                r = c.post(f"{url}/v1/localize", files={"image": ("q.jpg", data, "image/jpeg")})
-                wall = (time.perf_counter() - t) * 1000
-                r.raise_for_status()
-                timings = r.json().get("timings_ms", {})
-                rows.append({"wall": wall, **timings})
-            out[name] = rows
-    return out
-
-
-def serve_and_measure(bundle: MapBundle, images: list[bytes], warmup: list[bytes]) -> dict:
+def start(bundle: MapBundle) -> tuple[subprocess.Popen, str, float]:
+    """``credloc serve`` on ``bundle`` (feature cache off); returns it, its URL, start-up s."""
     port = free_port()
     env = dict(os.environ, CREDLOC_MAP_DIR=str(bundle.root.resolve()),
                CREDLOC_LOCALIZER__FEATURE_CACHE_MB="0", PYTHONPATH=str(ROOT))  # fmt: skip
@@ -197,26 +192,61 @@ def serve_and_measure(bundle: MapBundle, images: list[bytes], warmup: list[bytes
     url = f"http://127.0.0.1:{port}"
     try:
         wait_ready(url)
-        startup = time.perf_counter() - t0
-        rss_ready = peak_rss_mb(proc.pid)
-        with httpx.Client(timeout=120) as c:
-            for data in warmup:  # torch / oneDNN kernels
-                c.post(f"{url}/v1/localize", files={"image": ("q.jpg", data, "image/jpeg")})
-        result = passes(url, images, bundle)
-        return {"startup_s": startup, "rss_ready_mb": rss_ready, "rss_peak_mb": peak_rss_mb(proc.pid),
-                **result}  # fmt: skip
-    finally:
+    except BaseException:
         proc.terminate()
-        proc.wait(60)
+        raise
+    return proc, url, time.perf_counter() - t0
+
+
+def post(c: httpx.Client, url: str, data: bytes) -> dict:
+    t = time.perf_counter()
+    r = c.post(f"{url}/v1/localize", files={"image": ("q.jpg", data, "image/jpeg")})
+    wall = (time.perf_counter() - t) * 1000
+    r.raise_for_status()
+    return {"wall": wall, **r.json().get("timings_ms", {})}
+
+
+def measure(bundles: dict[str, MapBundle], images: list[bytes], warmup: list[bytes]) -> dict:
+    """Start each replica alone (start-up), then alternate every query between them.
+
+    Alternating puts both maps under the same machine load at every moment, which a
+    shared machine needs for the ratio of their latencies to mean anything.
+    """
+    procs: dict[str, tuple[subprocess.Popen, str, float]] = {}
+    out: dict[str, dict] = {k: {"cold": [], "warm": []} for k in bundles}
+    try:
+        for key, b in bundles.items():
+            procs[key] = start(b)
+            out[key]["startup_s"] = procs[key][2]
+            out[key]["rss_ready_mb"] = peak_rss_mb(procs[key][0].pid)
+        with httpx.Client(timeout=300) as c:
+            for data in warmup:  # torch / oneDNN kernels
+                for _, url, _ in procs.values():
+                    post(c, url, data)
+            for name in ("cold", "warm"):
+                if name == "cold":
+                    for b in bundles.values():
+                        evict(b)
+                for data in images:
+                    for key, (_, url, _) in procs.items():
+                        out[key][name].append(post(c, url, data))
+        for key, (proc, _, _) in procs.items():
+            out[key]["rss_peak_mb"] = peak_rss_mb(proc.pid)
+    finally:
+        for proc, _, _ in procs.values():
+            proc.terminate()
+            proc.wait(60)
+    return out
 
 
 def p(rows: list[dict], key: str, q: float) -> float:
     return float(np.percentile([r.get(key, 0.0) for r in rows], q))
 
 
-def report(results: dict[str, dict], bundles: dict[str, MapBundle], n: int, query: str) -> None:
-    print(f"\nqueries: {n} images of {query}, 1 client, feature cache off; load average "
-          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}\n")  # fmt: skip
+def report(results: dict[str, dict], bundles: dict[str, MapBundle], n: int, query: str,
+           load: tuple[float, float, float]) -> None:  # fmt: skip
+    print(f"\nqueries: {n} images of {query}, 1 client, feature cache off, alternating maps; "
+          f"load average before {load[0]:.1f}, after {os.getloadavg()[0]:.1f}\n")  # fmt: skip
     print("| map | images | start-up to /readyz s | peak RSS MB | localize p50 / p95 ms, warm | "
           "cold | retrieve p50 ms | read p50 ms (warm / cold) | disk KB/image (features + global + index) |")  # fmt: skip
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -246,13 +276,18 @@ def main() -> None:
     t0 = time.perf_counter()
     big = make_big(args.src, args.out, args.images, args.traversals)
     print(f"big map ready at {big.root} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    small = open_bundle(args.src, require=("features", "index"))
-    query = args.queries or (small.traversal_names("query") or small.traversal_names())[0]
-    images = query_bytes(small, query, (640, 480), args.n)
+    src = open_bundle(args.src, require=("features", "index"))
+    small = src  # the reference: the built map itself, or as many traversals as the big one
+    if len(src.traversal_names("database")) != args.traversals:
+        small = make_big(args.src, args.out.with_name(args.out.name + "-small"), None,
+                         args.traversals)  # fmt: skip
+    query = args.queries or (src.traversal_names("query") or src.traversal_names())[0]
+    images = query_bytes(src, query, (640, 480), args.n)
     warmup = images[:5]  # the cold pass evicts the feature files after it
     bundles = {"small": small, "big": big}
-    results = {k: serve_and_measure(b, images, warmup) for k, b in bundles.items()}
-    report(results, bundles, len(images), query)
+    load = os.getloadavg()
+    results = measure(bundles, images, warmup)
+    report(results, bundles, len(images), query, load)
 
 
 if __name__ == "__main__":
