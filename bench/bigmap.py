@@ -198,12 +198,19 @@ def start(bundle: MapBundle) -> tuple[subprocess.Popen, str, float]:
     return proc, url, time.perf_counter() - t0
 
 
-def post(c: httpx.Client, url: str, data: bytes) -> dict:
-    t = time.perf_counter()
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) a process has used so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def post(c: httpx.Client, url: str, data: bytes, pid: int) -> dict:
+    """One request: wall ms, the server's CPU ms for it (robust to machine load), stages."""
+    cpu, t = cpu_s(pid), time.perf_counter()
     r = c.post(f"{url}/v1/localize", files={"image": ("q.jpg", data, "image/jpeg")})
     wall = (time.perf_counter() - t) * 1000
     r.raise_for_status()
-    return {"wall": wall, **r.json().get("timings_ms", {})}
+    return {"wall": wall, "cpu": (cpu_s(pid) - cpu) * 1000, **r.json().get("timings_ms", {})}
 
 
 def measure(bundles: dict[str, MapBundle], images: list[bytes], warmup: list[bytes]) -> dict:
@@ -219,17 +226,18 @@ def measure(bundles: dict[str, MapBundle], images: list[bytes], warmup: list[byt
             procs[key] = start(b)
             out[key]["startup_s"] = procs[key][2]
             out[key]["rss_ready_mb"] = peak_rss_mb(procs[key][0].pid)
+            out[key]["startup_cpu_s"] = cpu_s(procs[key][0].pid)
         with httpx.Client(timeout=300) as c:
             for data in warmup:  # torch / oneDNN kernels
-                for _, url, _ in procs.values():
-                    post(c, url, data)
+                for proc, url, _ in procs.values():
+                    post(c, url, data, proc.pid)
             for name in ("cold", "warm"):
                 if name == "cold":
                     for b in bundles.values():
                         evict(b)
                 for data in images:
-                    for key, (_, url, _) in procs.items():
-                        out[key][name].append(post(c, url, data))
+                    for key, (proc, url, _) in procs.items():
+                        out[key][name].append(post(c, url, data, proc.pid))
         for key, (proc, _, _) in procs.items():
             out[key]["rss_peak_mb"] = peak_rss_mb(proc.pid)
     finally:
@@ -247,21 +255,24 @@ def report(results: dict[str, dict], bundles: dict[str, MapBundle], n: int, quer
            load: tuple[float, float, float]) -> None:  # fmt: skip
     print(f"\nqueries: {n} images of {query}, 1 client, feature cache off, alternating maps; "
           f"load average before {load[0]:.1f}, after {os.getloadavg()[0]:.1f}\n")  # fmt: skip
-    print("| map | images | start-up to /readyz s | peak RSS MB | localize p50 / p95 ms, warm | "
-          "cold | retrieve p50 ms | read p50 ms (warm / cold) | disk KB/image (features + global + index) |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| map | images | start-up to /readyz s (server CPU s) | peak RSS MB | "
+          "localize p50 / p95 ms, warm | cold | server CPU ms per request p50, warm | "
+          "retrieve p50 ms | read p50 ms, warm / cold | disk KB/image: features + global + index |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for key, r in results.items():
         b = bundles[key]
         n_img = sum(len(b.table(t)) for t in b.traversal_names("database"))
         d = disk_per_image(b)
         w, c = r["warm"], r["cold"]
-        print(f"| {key} | {n_img:,} | {r['startup_s']:.1f} | {r['rss_peak_mb']:.0f} | "
-              f"{p(w, 'wall', 50):.0f} / {p(w, 'wall', 95):.0f} | {p(c, 'wall', 50):.0f} / "
-              f"{p(c, 'wall', 95):.0f} | {p(w, 'retrieve', 50):.1f} | {p(w, 'read', 50):.1f} / "
-              f"{p(c, 'read', 50):.1f} | {d['features']:.1f} + {d['global']:.1f} + {d['index']:.1f} "
-              f"= {d['features'] + d['global'] + d['index']:.1f} |")  # fmt: skip
-    ratio = p(results["big"]["warm"], "wall", 50) / p(results["small"]["warm"], "wall", 50)
-    print(f"\nbig / small localize p50 (warm): {ratio:.2f}x")
+        print(f"| {key} | {n_img:,} | {r['startup_s']:.1f} ({r['startup_cpu_s']:.1f}) | "
+              f"{r['rss_peak_mb']:.0f} | {p(w, 'wall', 50):.0f} / {p(w, 'wall', 95):.0f} | "
+              f"{p(c, 'wall', 50):.0f} / {p(c, 'wall', 95):.0f} | {p(w, 'cpu', 50):.0f} | "
+              f"{p(w, 'retrieve', 50):.1f} | {p(w, 'read', 50):.1f} / {p(c, 'read', 50):.1f} | "
+              f"{d['features']:.1f} + {d['global']:.1f} + {d['index']:.1f} = "
+              f"{d['features'] + d['global'] + d['index']:.1f} |")  # fmt: skip
+    for what in ("wall", "cpu"):
+        ratio = p(results["big"]["warm"], what, 50) / p(results["small"]["warm"], what, 50)
+        print(f"big / small localize p50 ({what}, warm): {ratio:.2f}x")
 
 
 def main() -> None:
