@@ -8,7 +8,7 @@ HOST   ?= 127.0.0.1
 PORT   ?= 8000
 PYTEST_ARGS ?=
 
-.PHONY: serve test lint typecheck bench demo-map clean-venv
+.PHONY: serve test lint typecheck bench demo-map screenshots clean-venv
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,12 @@ typecheck: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/localize.py
+
+# 1280x800 screenshots of the console's pages on the demo map into docs/img/ (serve
+# builds the map first if missing) and the localize page's first render; needs Debian's
+# chromium (apt-get install chromium).
+screenshots: $(STAMP)
+	$(BIN)/python bench/console.py --map models/demo --out docs/img
 
 demo-map: $(STAMP)
 	$(BIN)/credloc simulate --preset demo models/demo

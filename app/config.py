@@ -54,6 +54,10 @@ class SessionSettings(BaseModel):
     ws_queue: int = Field(8, ge=1, le=1024, description="frames buffered per WebSocket")
 
 
+class UiSettings(BaseModel):
+    enabled: bool = Field(True, description="serve the web console at /ui (read-only pages)")
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CREDLOC_", env_nested_delimiter="__")
 
@@ -66,6 +70,7 @@ class Settings(BaseSettings):
     localizer: LocalizerSettings = LocalizerSettings()
     filter: FilterSettings = FilterSettings()
     sessions: SessionSettings = SessionSettings()
+    ui: UiSettings = UiSettings()
 
     @property
     def is_default_map(self) -> bool:

@@ -13,7 +13,17 @@ from starlette.concurrency import run_in_threadpool
 from app import __version__
 from app.api.errors import install_error_handlers
 from app.api.metrics import Metrics, install_metrics
-from app.api.routes import admin, health, localize, sessions, stream
+from app.api.routes import (
+    admin,
+    error_models,
+    health,
+    localize,
+    map_data,
+    metrics_summary,
+    sessions,
+    stream,
+)
+from app.api.routes.ui import install_ui
 from app.api.uploads import BodyLimitMiddleware
 from app.config import Settings, get_settings
 from app.domain.imageio import ImageLimits
@@ -63,6 +73,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.limits.max_upload_bytes)
     for module in (health, localize, sessions, stream, admin):
         app.include_router(module.router)
+    for module in (map_data, error_models, metrics_summary):
+        app.include_router(module.router)
+    if settings.ui.enabled:
+        install_ui(app)
     return app
 
 

@@ -18,6 +18,7 @@ _NKPM_BUCKETS = (5, 10, 15, 20, 30, 50, 75, 100, 150, 200, 300, 400, 600, 800, 1
 class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        self.started = time.monotonic()  # for the JSON summary's uptime
         r = self.registry
         self.requests = Counter(
             "credloc_requests_total", "HTTP requests", ["route", "method", "status"], registry=r

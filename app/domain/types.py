@@ -161,6 +161,21 @@ class VerifiedCandidate:
 
 
 @dataclass(frozen=True, slots=True)
+class InlierMatches:
+    """The winner's verified correspondences: query_xy, map_xy (k, 2) pixels in each
+    image's working frame of ``query_size`` / ``map_size`` (width, height)."""
+
+    query_xy: FloatArray
+    map_xy: FloatArray
+    query_size: tuple[int, int]
+    map_size: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        if self.query_xy.shape != self.map_xy.shape or self.query_xy.shape[-1:] != (2,):
+            raise ValueError("query_xy and map_xy must both be (k, 2)")
+
+
+@dataclass(frozen=True, slots=True)
 class LocalizationResult:
     """The measurement: the best verified map image, or an explicit no-fix.
 
@@ -173,6 +188,7 @@ class LocalizationResult:
     candidates: tuple[VerifiedCandidate, ...]
     timings_ms: dict[str, float] = field(default_factory=dict)
     reason: str | None = None
+    inliers: InlierMatches | None = None  # the winner's verified matches
 
     def __post_init__(self) -> None:
         if self.status not in ("ok", "no_fix"):

@@ -114,9 +114,12 @@ def _apply_heading_hint(result: LocalizationResult, hint: float, floor: int) -> 
         if abs(float(wrap_angle(c.pose.heading - hint))) <= HEADING_HINT_TOLERANCE
     )
     if keep and keep[0].n_kpm >= floor:
-        return replace(result, status="ok", winner=keep[0], candidates=keep, reason=None)
+        inliers = result.inliers if keep[0] == result.winner else None  # another image's
+        return replace(result, status="ok", winner=keep[0], candidates=keep, reason=None,
+                       inliers=inliers)  # fmt: skip
     reason = result.reason or "no verified candidate faces within 60 degrees of the heading hint"
-    return replace(result, status="no_fix", winner=None, candidates=keep, reason=reason)
+    return replace(result, status="no_fix", winner=None, candidates=keep, reason=reason,
+                   inliers=None)  # fmt: skip
 
 
 def uncertainty_dict(u: Uncertainty | None) -> dict[str, Any] | None:
@@ -136,7 +139,22 @@ def uncertainty_dict(u: Uncertainty | None) -> dict[str, Any] | None:
     }
     if u.radius is not None:
         out["p_within_radius"] = {"radius_m": u.radius, "probability": u.prob_within}
+    if u.log_thresholds is not None:  # the GMM's regions, so clients draw these contours
+        out["hdr_log_thresholds"] = {
+            str(c): _finite(float(t))
+            for c, t in zip(u.levels.tolist(), u.log_thresholds, strict=True)
+        }
     return out
+
+
+def inliers_dict(loc: Located) -> dict[str, Any] | None:
+    """The winner's verified matches, pixels rounded to 0.1."""
+    m = loc.result.inliers
+    if m is None:
+        return None
+    return {"query_size": list(m.query_size), "map_size": list(m.map_size),
+            "query_xy": np.round(m.query_xy, 1).tolist(),
+            "map_xy": np.round(m.map_xy, 1).tolist()}  # fmt: skip
 
 
 def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:

@@ -27,7 +27,7 @@ import torch
 from app.domain.features.base import LocalFeatureSet
 from app.domain.features.presets import DEFAULT_PRESET, FeaturePreset, get_preset, make_extractor
 from app.domain.imageio import ImageLimits, decode_image, normalize_image
-from app.domain.matching.base import PairMatches
+from app.domain.matching.base import PairMatches, Verification
 from app.domain.matching.mutual_nn import MutualNNMatcher
 from app.domain.matching.verify import MagsacVerifier
 from app.domain.retrieval.candidates import (
@@ -36,7 +36,7 @@ from app.domain.retrieval.candidates import (
     PooledRetriever,
 )
 from app.domain.threads import configure_torch_threads, limit_blas_threads
-from app.domain.types import LocalizationResult, RetrievalHit, VerifiedCandidate
+from app.domain.types import InlierMatches, LocalizationResult, RetrievalHit, VerifiedCandidate
 from app.storage.bundle import BundleIncomplete, MapBundle
 from app.storage.features import load_padded, read_features
 from app.storage.globals import load_global_descriptors, load_index, load_vocabulary
@@ -301,14 +301,15 @@ class Localizer:
         matches = self._match(feats, hits)
         timings["match"] = _ms(t)
         t = time.perf_counter()
-        verified = self._verify(feats, hits, matches)
+        verified, masks = self._verify(feats, hits, matches)
         timings["verify"] = _ms(t)
         if not verified or verified[0].n_kpm < self.config.inlier_floor:
             best = verified[0].n_kpm if verified else 0
             why = f"best candidate has n_kpm={best} < min_inliers={self.config.inlier_floor}"
             return self._no_fix(tuple(verified), timings, t0, why)
         timings["total"] = _ms(t0)
-        return LocalizationResult("ok", verified[0], tuple(verified), timings)
+        inliers = self._inliers(feats, hits, matches, masks, verified[0])
+        return LocalizationResult("ok", verified[0], tuple(verified), timings, inliers=inliers)
 
     def _check_traversals(self, traversals: Sequence[str] | None) -> list[str]:
         if traversals is None:
@@ -328,23 +329,46 @@ class Localizer:
 
     def _verify(
         self, feats: LocalFeatureSet, hits: list[RetrievalHit], matches: list[PairMatches]
-    ) -> list[VerifiedCandidate]:
+    ) -> tuple[list[VerifiedCandidate], dict[int, npt.NDArray[np.bool_]]]:
+        """Verified candidates, best first, and each one's inlier mask by hit number."""
         order = sorted(range(len(hits)), key=lambda i: (-len(matches[i]), -hits[i].score))
         chosen = [
             i for i in order[: self.config.n_verify] if len(matches[i]) >= self.config.min_putative
         ]
 
-        def run(i: int) -> int:
+        def run(i: int) -> Verification:
             h, m = hits[i], matches[i]
             map_kp = self.features[h.traversal].keypoints[h.index]
-            return self.verifier.verify(feats.keypoints[m.query_idx], map_kp[m.map_idx]).n_inliers
+            return self.verifier.verify(feats.keypoints[m.query_idx], map_kp[m.map_idx])
 
-        inliers = list(self._pool.map(run, chosen)) if len(chosen) > 1 else [run(i) for i in chosen]
+        checks = list(self._pool.map(run, chosen)) if len(chosen) > 1 else [run(i) for i in chosen]
         out = [
-            self._candidate(hits[i], len(matches[i]), n)
-            for i, n in zip(chosen, inliers, strict=True)
+            self._candidate(hits[i], len(matches[i]), v.n_inliers)
+            for i, v in zip(chosen, checks, strict=True)
         ]
-        return sorted(out, key=lambda c: (-c.n_kpm, -c.n_putative, -c.retrieval_score))
+        masks = {i: v.inlier_mask for i, v in zip(chosen, checks, strict=True)}
+        return sorted(out, key=lambda c: (-c.n_kpm, -c.n_putative, -c.retrieval_score)), masks
+
+    def _inliers(
+        self,
+        feats: LocalFeatureSet,
+        hits: list[RetrievalHit],
+        matches: list[PairMatches],
+        masks: dict[int, npt.NDArray[np.bool_]],
+        winner: VerifiedCandidate,
+    ) -> InlierMatches | None:
+        """The winner's inlier correspondences (for drawing them), in working pixels."""
+        i = next((i for i in masks if (hits[i].traversal, hits[i].index) ==
+                  (winner.traversal, winner.index)), None)  # fmt: skip
+        if i is None or masks[i].shape[0] != len(matches[i]):
+            return None
+        h, m, keep = hits[i], matches[i], masks[i]
+        tf = self.features[h.traversal]
+        map_kp = tf.keypoints[h.index][m.map_idx][keep]
+        qsize, msize = feats.image_size.tolist(), tf.image_sizes[h.index].tolist()
+        return InlierMatches(np.asarray(feats.keypoints[m.query_idx][keep], np.float64),
+                             np.asarray(map_kp, np.float64), (int(qsize[0]), int(qsize[1])),
+                             (int(msize[0]), int(msize[1])))  # fmt: skip
 
     def _candidate(self, hit: RetrievalHit, n_putative: int, n_kpm: int) -> VerifiedCandidate:
         pose = self.tables[hit.traversal].pose(hit.index)

@@ -11,12 +11,18 @@ from starlette.concurrency import run_in_threadpool
 from app.api.auth import AdminDep
 from app.api.deps import RuntimeDep
 from app.api.errors import ApiError
+from app.api.replies import JobOut, RebuildStarted, error_responses
 from app.services.rebuild import JobBusy
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"])
 
 
-@router.post("/error-models/rebuild", status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "/error-models/rebuild",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=RebuildStarted,
+    responses=error_responses(401, 403, 409, 503),
+)
 async def rebuild(request: Request, _: AdminDep, runtime: RuntimeDep) -> Any:
     """Start an error-model rebuild (cross-validation + fit) outside the request path."""
     if runtime.store.is_locked():  # a rebuild started on another replica of this map
@@ -38,7 +44,7 @@ async def rebuild(request: Request, _: AdminDep, runtime: RuntimeDep) -> Any:
     return {"job_id": job.id, "state": job.state, "status_url": f"/v1/admin/jobs/{job.id}"}
 
 
-@router.get("/jobs/{job_id}")
+@router.get("/jobs/{job_id}", response_model=JobOut, responses=error_responses(401, 403, 404))
 async def get_job(job_id: str, request: Request, _: AdminDep) -> dict[str, Any]:
     """A rebuild job's state and progress."""
     job = request.app.state.rebuilds.get(job_id)

@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep
+from app.api.replies import MapInfoOut, ReadyOut, error_responses
 
 router = APIRouter(tags=["health"])
 
@@ -19,7 +20,11 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get(
+    "/readyz",
+    response_model=ReadyOut,
+    responses={503: {"model": ReadyOut, "description": "not ready"}},
+)
 async def readyz(request: Request) -> Any:
     """Readiness: the map and its error models are loaded and the session store answers."""
     runtime = getattr(request.app.state, "runtime", None)
@@ -38,7 +43,7 @@ async def readyz(request: Request) -> Any:
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@router.get("/v1/map")
+@router.get("/v1/map", response_model=MapInfoOut, responses=error_responses(503))
 async def map_info(runtime: RuntimeDep) -> dict[str, Any]:
     """The served map: traversals, conditions, feature preset, origin."""
     return runtime.map_info()

@@ -8,9 +8,10 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SettingsDep
+from app.api.replies import LocalizeOut, error_responses
 from app.api.uploads import locate_checked, parse_levels, read_image, require_multipart
 from app.domain.geo import enu_to_geodetic
-from app.services.fixes import DEFAULT_LEVELS, located_to_dict
+from app.services.fixes import DEFAULT_LEVELS, inliers_dict, located_to_dict
 
 router = APIRouter(tags=["localize"])
 
@@ -28,8 +29,12 @@ EXAMPLE = {
 
 
 @router.post(
-    "/v1/localize", responses={200: {"content": {"application/json": {"example": EXAMPLE}}}}
-)
+    "/v1/localize",
+    response_model=LocalizeOut,
+    response_model_exclude_unset=True,
+    responses={200: {"content": {"application/json": {"example": EXAMPLE}}},
+               **error_responses(400, 413, 415, 422, 503)},
+)  # fmt: skip
 async def localize(
     request: Request,
     runtime: RuntimeDep,
@@ -47,6 +52,9 @@ async def localize(
         float | None,
         Form(allow_inf_nan=False, description="heading hint (rad): ignore map images facing away"),
     ] = None,
+    matches: Annotated[
+        bool, Form(description="also return the winner's inlier matches (inlier_matches)")
+    ] = False,
 ) -> dict[str, Any]:
     """Localize one image: position, matched image, n_kpm and its bin, covariance, bounds, mixture."""
     require_multipart(request.headers.get("content-type"))
@@ -56,7 +64,10 @@ async def localize(
     located = await run_in_threadpool(locate_checked, runtime.locate, data, lv, radius, heading)
     request.app.state.metrics.observe_located(located)
     origin = runtime.bundle.manifest.geodetic_origin
-    return shape_reply(located_to_dict(located, model), model, origin)
+    out = shape_reply(located_to_dict(located, model), model, origin)
+    if matches:
+        out["inlier_matches"] = inliers_dict(located)
+    return out
 
 
 def shape_reply(out: dict[str, Any], model: str, origin: dict[str, float] | None) -> dict[str, Any]:

@@ -136,6 +136,9 @@ def fit_mixture(points: FloatArray, config: GmmConfig) -> tuple[GaussianMixture,
     wrong-place errors. The core's K is capped by ``n // min_per_component`` and the
     number of distinct points, and chosen by BIC with ``select="bic"``.
     """
+    if points.shape[0] < 2:  # a shrunk cell resampled to one point: EM needs two
+        one = GaussianMixture(np.ones(1), points[:1].copy(), config.reg_covar * np.eye(2)[None])
+        return one, True, 0.0
     tail = np.zeros(points.shape[0], dtype=bool)
     if config.tail_component and config.n_components > 1 and points.shape[0] > 2:
         tail = split_tail(points, config.tail_level, config.reg_covar)

@@ -201,3 +201,11 @@ def test_configs_from_before_the_floor_read_without_it() -> None:
     assert d["wrong_place_floor"] is True
     del d["wrong_place_floor"]
     assert GmmConfig.from_dict(d).wrong_place_floor is False
+
+
+def test_a_one_point_cell_fits_one_floored_component() -> None:
+    # a shrunk cell with n_eff ~ 1 is resampled to one point (a map of a few dozen frames)
+    mixture, converged, _ = fit_mixture(np.array([[-0.06, 1.35]]), GmmConfig())
+    assert converged and mixture.n_components == 1
+    assert np.allclose(mixture.means, [[-0.06, 1.35]])
+    assert np.allclose(mixture.covs[0], GmmConfig().reg_covar * np.eye(2))

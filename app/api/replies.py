@@ -1,0 +1,351 @@
+"""Typed replies of the read routes the console uses (localize, map data, error models,
+metrics summary, session feed). Every field here is in the OpenAPI schema, which the
+console's tests check its reads against.
+
+The localize reply allows extra keys at its top level and in ``uncertainty``: fields
+added there by other routes' code are passed through rather than silently dropped.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Closed(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class XYOut(Closed):
+    x: float
+    y: float
+
+
+class LatLon(Closed):
+    lat: float
+    lon: float
+
+
+class BinOut(Closed):
+    index: int
+    n_kpm_range: list[float | None] = Field(description="[lo, hi); hi is null for the last bin")
+
+
+class CandidateOut(Closed):
+    traversal: str
+    image_id: str
+    index: int
+    position: XYOut
+    heading: float
+    n_kpm: int
+    n_putative: int
+    retrieval_score: float
+
+
+class ConditionOut(Closed):
+    estimated: str | None
+    probabilities: dict[str, float]
+
+
+class LevelOut(Closed):
+    bound_m: float | None
+    equivalent_radius_m: float | None
+    status: str
+
+
+class ProbabilityWithin(Closed):
+    radius_m: float
+    probability: float | None
+
+
+class ModelDetail(Closed):
+    bin: BinOut
+    levels: dict[str, LevelOut]
+    provenance: dict[str, Any]
+    p_within_radius: ProbabilityWithin | None = None
+    hdr_log_thresholds: dict[str, float | None] | None = Field(
+        None,
+        description="GMM only: per level c, the natural-log density t_c of the error mixture "
+        "`uncertainty.gmm` (1/m^2, all components) whose region {delta : log p(delta) >= t_c} "
+        "is the calibrated c highest-density region of the error delta = fix - truth; null "
+        "for an insufficient level (unbounded region)",
+    )
+
+
+class ComponentOut(Closed):
+    weight: float
+    mean: list[float] = Field(description="error mean (m), map frame")
+    covariance: list[list[float]]
+    wrong_place: bool
+
+
+class PWithinBoth(Closed):
+    radius_m: float
+    gaussian: float | None
+    gmm: float | None
+
+
+class UncertaintyOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    model: Literal["gaussian", "gmm"]
+    covariance: list[list[float]] = Field(description="error covariance (m^2), map frame")
+    bounds_m: dict[str, float | None] = Field(
+        description="per level c, the radius with P(|error| <= radius) >= c (discs on the "
+        "error's length)"
+    )
+    insufficient_levels: list[str]
+    gmm: list[ComponentOut] | None
+    gaussian_model: ModelDetail | None
+    gmm_model: ModelDetail | None
+    p_within_radius: PWithinBoth | None = None
+
+
+class InlierMatchesOut(Closed):
+    query_size: list[int] = Field(description="(width, height) of the query's working frame")
+    map_size: list[int] = Field(description="(width, height) of the map image's working frame")
+    query_xy: list[list[float]] = Field(description="(k, 2) pixels in the query's working frame")
+    map_xy: list[list[float]] = Field(description="(k, 2) pixels in the map image's frame")
+
+
+class LocalizeOut(BaseModel):
+    """The /v1/localize reply (see docs/service.md)."""
+
+    model_config = ConfigDict(extra="allow")
+    status: Literal["ok", "no_fix"]
+    reason: str | None
+    traversal: str | None
+    image_id: str | None
+    index: int | None
+    position: XYOut | None
+    heading: float | None
+    n_kpm: int | None
+    n_putative: int | None
+    retrieval_score: float | None
+    candidates: list[CandidateOut]
+    timings_ms: dict[str, float]
+    error_model_version: str | None
+    condition: ConditionOut
+    n_kpm_bin: BinOut | None = Field(None, description="left out for a no-fix")
+    uncertainty: UncertaintyOut | None
+    wgs84: LatLon | None
+    inlier_matches: InlierMatchesOut | None = Field(
+        None, description="the winner's verified matches (only when the request set matches)"
+    )
+    support: dict[str, Any] | None = Field(
+        None, description="whether the map supports the fix: {status, evidence}, where present"
+    )
+
+
+# -- map data ------------------------------------------------------------------------
+class TrackOut(Closed):
+    name: str
+    condition: str
+    role: str
+    image_id: list[str]
+    timestamp: list[float] = Field(description="seconds")
+    x: list[float] = Field(description="m, map frame")
+    y: list[float] = Field(description="m, map frame")
+    heading: list[float] = Field(description="rad, map frame")
+
+
+class MapTracksOut(Closed):
+    name: str
+    geodetic_origin: dict[str, float] | None = Field(
+        description="lat, lon, alt of the map frame's origin (x east, y north), or null"
+    )
+    traversals: list[TrackOut]
+
+
+class KeypointsOut(Closed):
+    traversal: str
+    image_id: str
+    image_size: list[int] = Field(description="(width, height) of the working frame")
+    keypoints: list[list[float]] = Field(description="(n, 2) pixels in the working frame")
+
+
+# -- error models --------------------------------------------------------------------
+class ModelCalibration(Closed):
+    ece: float | None
+    ece_tie_aware: float | None = None
+    coverage: dict[str, float | None]
+
+
+class TraversalCalibration(Closed):
+    condition: str | None
+    n: int
+    gaussian: ModelCalibration | None = None
+    gmm: ModelCalibration | None = None
+
+
+class CalibrationWarning(Closed):
+    traversal: str
+    condition: str | None
+    model: str
+    level: float
+    observed: float
+    band: list[float]
+    verdict: str
+    message: str
+
+
+class CalibrationOut(Closed):
+    method: str | None
+    per_traversal: dict[str, TraversalCalibration]
+    warnings: list[CalibrationWarning]
+
+
+class VersionSummary(Closed):
+    version: str
+    created_at: str | None
+    traversals: list[str]
+    n_records: int | None
+    build_seconds: float | None
+    calibration: CalibrationOut | None = Field(
+        description="the leave-one-traversal-out self-check, or null when it did not run"
+    )
+
+
+class ErrorModelsOut(Closed):
+    current: str | None = Field(description="the version CURRENT names")
+    served: str | None = Field(description="the version this replica serves")
+    versions: list[VersionSummary] = Field(description="newest first")
+
+
+class ReliabilityCurve(Closed):
+    levels: list[float] = Field(description="nominal confidence levels")
+    observed: list[float | None] = Field(description="held-out share inside each region")
+    ece: float | None
+    ece_ci: list[float | None] | None = None
+
+
+class TraversalReliability(Closed):
+    condition: str | None
+    n: int
+    gaussian: ReliabilityCurve | None = None
+    gmm: ReliabilityCurve | None = None
+
+
+class BoundsBin(Closed):
+    index: int
+    n_kpm_range: list[float | None]
+    n_samples: int = Field(description="the traversal's own records in the bin")
+    n_effective: float = Field(description="after borrowing from other traversals")
+    bounds_m: dict[str, float | None] = Field(description="sigma_c per level (null: unbounded)")
+
+
+class TraversalBounds(Closed):
+    condition: str | None
+    n_records: int | None
+    bins: list[BoundsBin]
+
+
+class VersionDetailOut(Closed):
+    version: str
+    summary: VersionSummary
+    served: bool
+    reliability: dict[str, TraversalReliability] = Field(
+        description="per held-out traversal, the reliability curves (empty without self-check)"
+    )
+    bounds: dict[str, TraversalBounds] = Field(
+        description="per traversal, the pooled Gaussian model's sigma_c bounds by n_kpm bin"
+    )
+
+
+# -- metrics summary -----------------------------------------------------------------
+class RouteStats(Closed):
+    route: str
+    method: str
+    status: str
+    count: float
+
+
+class LatencyStats(Closed):
+    name: str = Field(description="route template or stage name")
+    count: float
+    sum_seconds: float
+    p50_seconds: float | None = Field(description="from the histogram's buckets")
+    p95_seconds: float | None
+
+
+class MetricsSummaryOut(Closed):
+    uptime_seconds: float
+    requests: list[RouteStats]
+    request_latency: list[LatencyStats]
+    stage_latency: list[LatencyStats]
+    localizations: dict[str, float]
+    live_sessions: float | None
+    ws_overflow: float
+
+
+# -- errors --------------------------------------------------------------------------
+class ErrorDetail(BaseModel):
+    code: str
+    message: str
+    detail: Any = None
+
+
+class ErrorOut(BaseModel):
+    """Every error: ``{"error": {"code", "message", "detail"}}`` (api/errors.py)."""
+
+    error: ErrorDetail
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` for a route: each status with the error body's schema."""
+    what = {401: "no bearer token", 403: "wrong token or admin API disabled",
+            404: "not found", 409: "conflict", 413: "body too large", 415: "wrong media type",
+            422: "invalid input", 503: "map or error models not loaded, or store down"}  # fmt: skip
+    return {s: {"model": ErrorOut, "description": what.get(s, "error")} for s in statuses}
+
+
+# -- admin jobs ----------------------------------------------------------------------
+class RebuildStarted(Closed):
+    job_id: str
+    state: str
+    status_url: str
+
+
+class JobOut(Closed):
+    id: str
+    kind: str
+    state: Literal["queued", "running", "succeeded", "failed"]
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    progress: dict[str, Any] = Field(
+        description="the child's last progress line: stage, done, total, item"
+    )
+    result: dict[str, Any] | None
+    error: str | None
+    log_tail: list[str]
+
+
+# -- health and map ------------------------------------------------------------------
+class ReadyOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    status: Literal["ready", "not_ready"]
+    map: bool
+    error_models: str | None = Field(description="the error-model version served")
+    session_store: Literal["ok", "unavailable"]
+
+
+class TraversalInfoOut(Closed):
+    name: str
+    condition: str
+    role: str
+    n_images: int
+
+
+class MapInfoOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: str
+    format_version: int
+    created_at: str | None
+    feature_preset: str | None
+    geodetic_origin: dict[str, float] | None
+    camera: dict[str, Any] | None
+    traversals: list[TraversalInfoOut]
+    served_traversals: list[str]
+    error_model_version: str | None
+    stages: list[str]
