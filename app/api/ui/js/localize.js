@@ -79,7 +79,7 @@
     for (const c of LEVELS) {
       const radius = u.bounds_m[c];
       if (radius === null || radius === undefined) continue;
-      L.circle(centre, { radius, color: colour(c), weight: 1.5, fill: false, className: `cl-bound cl-bound-${c.replace(".", "_")}` })
+      L.circle(centre, { radius, color: colour(c), weight: 1.8, dashArray: "6 4", fill: false, className: `cl-bound cl-bound-${c.replace(".", "_")}` })
         .bindTooltip(`calibrated bound ${c}: ${fmt(radius)} m (error length)`).addTo(layers);
       drawn.bounds[c] = radius;
       reach = Math.max(reach, radius);

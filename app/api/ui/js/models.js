@@ -70,7 +70,9 @@
     const cal = d.summary.calibration;
     if (cal) {
       const items = cal.warnings.map((w) => `<li class="${w.verdict === "overconfident" ? "bad" : "warn"}">${esc(w.message)}</li>`).join("");
-      column.insertAdjacentHTML("beforeend", `<div class="muted">${esc(cal.method)}</div><ul class="warnings">${items || "<li class='ok'>no self-check warnings</li>"}</ul>`);
+      const list = `<ul class="warnings">${items || "<li class='ok'>no self-check warnings</li>"}</ul>`;
+      const shown = cal.warnings.length > 4 ? `<details><summary>${cal.warnings.length} self-check warnings</summary>${list}</details>` : list;
+      column.insertAdjacentHTML("beforeend", `<div class="muted">${esc(cal.method)}</div>${shown}`);
     } else column.insertAdjacentHTML("beforeend", '<p class="muted">no self-check (needs 3 database traversals)</p>');
     const plots = document.createElement("div");
     plots.className = "plots";
