@@ -146,6 +146,23 @@ def test_localize_carries_the_hdr_thresholds_and_inlier_matches(
     )
 
 
+@pytest.mark.parametrize(
+    "form",
+    [{"model": "gaussian"}, {"model": "gmm", "radius": "3"}, {"levels": "0.95", "radius": "2"},
+     {"heading": "3.0", "matches": "true"}, {"heading": "0.0", "matches": "true"}],
+    ids=["gaussian", "gmm-radius", "one-level", "heading-away-no-fix", "heading-along"],
+)  # fmt: skip
+def test_every_localize_reply_shape_is_the_schemas(
+    client: TestClient, doc: dict, console_map: Path, form: dict
+) -> None:
+    files = {"image": ("q.jpg", query_image(console_map, 8), "image/jpeg")}
+    d = check(doc, "post", "/v1/localize", client.post("/v1/localize", files=files, data=form))
+    if d["status"] == "no_fix":  # facing away from every map image of the loop
+        assert d["uncertainty"] is None and "n_kpm_bin" not in d and d["inlier_matches"] is None
+    else:
+        assert d["uncertainty"]["model"] == form.get("model", "gaussian")
+
+
 def test_tracks_are_the_tables(client: TestClient, console_map: Path) -> None:
     from app.storage.bundle import open_bundle
 

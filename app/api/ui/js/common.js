@@ -229,4 +229,4 @@ credloc.plot = function (el, opts, data) {
 };
 
 credloc.stageColours = { decode: "#8c959f", extract: "#1f6feb", retrieve: "#8250df", match: "#bf3989",
-  verify: "#d1242f", uncertainty: "#0a7f6f", filter: "#9a6700" };
+  verify: "#d1242f", uncertainty: "#0a7f6f", filter: "#9a6700", read: "#57606a" };

@@ -132,7 +132,7 @@
   }
 
   function showTimings(t) {
-    const stages = ["decode", "extract", "retrieve", "match", "verify", "uncertainty"].filter((s) => t[s] !== undefined);
+    const stages = ["decode", "extract", "retrieve", "read", "match", "verify", "uncertainty"].filter((s) => t[s] !== undefined);
     const total = stages.reduce((a, s) => a + t[s], 0) || 1;
     el("timings").innerHTML = stages.map((s) => `<span title="${s} ${fmt(t[s], 1)} ms" style="width:${(100 * t[s]) / total}%;background:${credloc.stageColours[s]}"></span>`).join("");
     el("timings-legend").innerHTML = stages.map((s) => `<span><i style="background:${credloc.stageColours[s]}"></i>${s} ${fmt(t[s], 1)} ms</span>`).join("") +
