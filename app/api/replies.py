@@ -306,7 +306,8 @@ class RebuildStarted(Closed):
     status_url: str
 
 
-class JobOut(Closed):
+class JobOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
     id: str
     kind: str
     state: Literal["queued", "running", "succeeded", "failed"]
