@@ -52,6 +52,12 @@ class FilterSettings(BaseModel):
 class SessionSettings(BaseModel):
     ttl_seconds: float = Field(3600.0, gt=0)
     ws_queue: int = Field(8, ge=1, le=1024, description="frames buffered per WebSocket")
+    history_length: int = Field(
+        1000, ge=0, le=100_000, description="updates kept per session for /history (0: none)"
+    )
+    idempotency_window_s: float = Field(
+        300.0, gt=0, le=7 * 86400, description="how long an Idempotency-Key's reply is kept"
+    )
 
 
 class Settings(BaseSettings):

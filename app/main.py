@@ -21,7 +21,7 @@ from app.services.localizer import LocalizerConfig
 from app.services.rebuild import RebuildManager, cli_command
 from app.services.runtime import MapRuntime
 from app.services.sessions import SessionDefaults, SessionService
-from app.storage.sessions import make_session_store
+from app.storage.sessions import MemorySessionStore, RedisSessionStore, make_session_store
 
 log = logging.getLogger("credloc")
 
@@ -39,7 +39,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        store = make_session_store(settings.session_store, settings.sessions.ttl_seconds)
+        store = session_store(settings)
         app.state.sessions = SessionService(store, session_defaults(settings))
         runtime = await run_in_threadpool(load_runtime, settings)
         app.state.runtime = runtime
@@ -64,6 +64,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (health, localize, sessions, stream, admin):
         app.include_router(module.router)
     return app
+
+
+def session_store(settings: Settings) -> MemorySessionStore | RedisSessionStore:
+    s = settings.sessions
+    return make_session_store(
+        settings.session_store, s.ttl_seconds, s.history_length, s.idempotency_window_s
+    )
 
 
 def load_runtime(settings: Settings) -> MapRuntime:

@@ -167,7 +167,12 @@ def gardens_point_map(
 
 @pytest.fixture(scope="session")
 def sim_tiny_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The simulator's ``tiny`` preset, built and with error models (no shared data needed)."""
+    """The simulator's ``tiny`` preset, built and with error models (no shared data needed).
+
+    ``CREDLOC_TEST_TINY_MAP=<dir>`` uses one built before (``tests/build_tiny_map.py``)
+    instead, for quicker local runs; read-only like this one."""
+    if prebuilt := os.environ.get("CREDLOC_TEST_TINY_MAP"):
+        return Path(prebuilt)
     from app.pipeline.mapbuild import build_map
     from app.pipeline.modelbuild import build_error_models
     from app.sim.presets import simulate_bundle

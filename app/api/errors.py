@@ -15,7 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.domain import errors as de
 from app.domain.filters.config import FilterStateError
 from app.storage.bundle import BundleError
-from app.storage.sessions import SessionStoreUnavailable
+from app.storage.sessions import IdempotencyKeyReused, SessionStoreUnavailable
 
 log = logging.getLogger("credloc.api")
 # routes whose body is a multipart upload: anything else sent there is 415, not 422
@@ -37,6 +37,7 @@ STATUS_BY_ERROR: list[tuple[type[Exception], int]] = [
     (de.UnknownTraversal, 404),
     (de.SessionConflict, 409),
     (de.InvalidInput, 422),
+    (IdempotencyKeyReused, 422),
     (FilterStateError, 422),
     (de.ModelNotReady, 503),
     (SessionStoreUnavailable, 503),

@@ -54,6 +54,11 @@ class Metrics:
             "WebSocket frames refused because the queue was full",
             registry=r,
         )
+        self.idempotent_replays = Counter(
+            "credloc_idempotent_replays_total",
+            "session updates re-sent with an applied Idempotency-Key, answered from the store",
+            registry=r,
+        )
 
     def observe_stages(self, timings_ms: Mapping[str, float]) -> None:
         for stage, ms in timings_ms.items():

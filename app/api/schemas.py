@@ -184,3 +184,58 @@ class SessionOut(BaseModel):
     n_frames: int
     last_timestamp: float | None
     last: dict[str, Any] | None = None
+
+
+# -- session history ------------------------------------------------------------------
+
+
+class StateMean(BaseModel):
+    """The filter state's mean: map-frame position (m), heading (rad), speed (m/s), yaw
+    rate (rad/s)."""
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+    yaw_rate: float
+
+
+class PositionOut(BaseModel):
+    x: float
+    y: float
+
+
+class HistoryPosterior(BaseModel):
+    mean: StateMean
+    covariance: list[list[float]] = Field(description="5x5 over (x, y, heading, speed, yaw_rate)")
+
+
+class HistoryEntry(BaseModel):
+    """One committed update of a session."""
+
+    revision: int = Field(description="the session revision this update made")
+    committed_at: float = Field(description="server time of the commit (Unix s)")
+    idempotency_key: str | None = Field(description="the client's key, if it sent one")
+    kind: Literal["fix", "frame"] = Field(description="/fixes, or an image (/frames, stream)")
+    timestamp: float = Field(description="the update's own time (s)")
+    status: Literal[
+        "started", "restarted", "fused", "fused_failing_gate", "rejected", "predicted", "waiting"
+    ] = Field(
+        description="started: the filter (re)started from this fix; restarted: a restart "
+        "after a run of gate failures; fused / fused_failing_gate: the fix was fused and "
+        "passed / failed the NIS gate; rejected: it failed the gate and was left out; "
+        "predicted: a frame without a fix moved the belief to its time; waiting: a frame "
+        "without a fix before the first fix"
+    )
+    accepted: bool = Field(description="the fix went into the belief")
+    nis: float | None = Field(description="normalised innovation squared (null: no update)")
+    fix_position: PositionOut | None = Field(description="the fix (null: a frame without one)")
+    posterior: HistoryPosterior | None
+
+
+class HistoryOut(BaseModel):
+    session_id: str
+    revision: int = Field(description="the session's current revision")
+    capacity: int = Field(description="entries kept per session (CREDLOC_SESSIONS__HISTORY_LENGTH)")
+    entries: list[HistoryEntry] = Field(description="in revision order, oldest first")
+    more: bool = Field(description="entries after the last one returned were left out (limit)")

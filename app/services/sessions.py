@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -34,7 +35,15 @@ from app.domain.filters import (
 from app.domain.filters.credibility import belief_position, credible_area
 from app.domain.filters.start import Anchor, motion_between, unknown_motion
 from app.domain.types import Measurement
-from app.storage.sessions import SessionRecord, SessionStore, SessionStoreUnavailable
+from app.storage.sessions import (
+    Change,
+    Committed,
+    History,
+    Idempotency,
+    SessionRecord,
+    SessionStore,
+    SessionStoreUnavailable,
+)
 
 CREDIBLE_LEVELS = (0.68, 0.95, 0.997)
 # Monte Carlo size for mixture credible areas in replies: ~1 ms, areas to a few percent
@@ -125,7 +134,32 @@ class SessionService:
         """The store answers (Redis reachable; always True in memory)."""
         return self.store.ping()
 
+    def history(self, session_id: str, after: int = 0, limit: int | None = None) -> History:
+        """The session's update history (revision order), entries after ``after``."""
+        return self.store.history(session_id, after, limit)
+
+    def replay(self, session_id: str, idem: Idempotency) -> Committed | None:
+        """The stored answer if ``idem`` was applied to this session within the window."""
+        return self.store.replay(session_id, idem)
+
     # -- updates ----------------------------------------------------------------------
+    def _commit(
+        self,
+        session_id: str,
+        kind: str,
+        timestamp: float,
+        mutate: Callable[[SessionRecord], SessionRecord],
+        out: dict[str, Any],
+        idem: Idempotency | None,
+    ) -> Committed:
+        """``mutate`` (which fills ``out``) as one stored change with its history entry."""
+
+        def change(old: SessionRecord) -> Change:
+            new = mutate(old)
+            return Change(new, dict(out), history_entry(kind, timestamp, out))
+
+        return self.store.commit(session_id, change, idem)
+
     def apply_fix(
         self,
         session_id: str,
@@ -133,8 +167,11 @@ class SessionService:
         heading: float | None,
         odometry: Odometry | None = None,
         fix: dict[str, Any] | None = None,
-    ) -> tuple[SessionRecord, dict[str, Any]]:
-        """Fuse one fix; returns the new record and the reply's posterior summary."""
+        idem: Idempotency | None = None,
+        kind: str = "fix",
+    ) -> Committed:
+        """Fuse one fix; returns the revision and the reply's posterior summary (the
+        stored reply when ``idem`` was applied before: nothing changes then)."""
         out: dict[str, Any] = {}
         if heading is not None:  # what the filter (re)starts from
             measurement = replace(measurement, heading=heading)
@@ -161,7 +198,7 @@ class SessionService:
             new = _advance(old, config, posterior, measurement.timestamp, out)
             return replace(new, start_anchor=None if anchor is None else anchor.to_dict())
 
-        return self.store.update(session_id, mutate), out
+        return self._commit(session_id, kind, measurement.timestamp, mutate, out, idem)
 
     def apply_no_fix(
         self,
@@ -169,7 +206,8 @@ class SessionService:
         timestamp: float,
         odometry: Odometry | None = None,
         fix: dict[str, Any] | None = None,
-    ) -> tuple[SessionRecord, dict[str, Any]]:
+        idem: Idempotency | None = None,
+    ) -> Committed:
         """A frame without a fix: predict (and fuse odometry) to its time."""
         out: dict[str, Any] = {}
 
@@ -197,7 +235,7 @@ class SessionService:
             out["heading_known"] = old.start_anchor is None
             return _advance(old, config, posterior, timestamp, out)
 
-        return self.store.update(session_id, mutate), out
+        return self._commit(session_id, "frame", timestamp, mutate, out, idem)
 
     def _load(
         self, record: SessionRecord
@@ -260,6 +298,36 @@ def _advance(
         n_frames=old.n_frames + 1,
         last=dict(out),
     )
+
+
+def history_entry(kind: str, timestamp: float, out: dict[str, Any]) -> dict[str, Any]:
+    """One update as the session's history keeps it (the store adds revision, commit
+    time and idempotency key): what came in, whether the filter took it, and after."""
+    update, posterior = out.get("update"), out.get("posterior")
+    position = (out.get("fix") or {}).get("position")
+    if posterior is None:
+        status = "waiting"  # a frame without a fix before the session's first fix
+    elif position is None:
+        status = "predicted"  # a frame without a fix
+    elif update is None:
+        status = "started"
+    elif out.get("restarted"):
+        status = "restarted"  # from this fix, after a run of gate failures
+    elif update["rejected"]:
+        status = "rejected"
+    else:
+        status = "fused" if update["passed"] else "fused_failing_gate"
+    return {
+        "kind": kind,
+        "timestamp": timestamp,
+        "status": status,
+        "accepted": status in ("started", "restarted", "fused", "fused_failing_gate"),
+        "nis": None if update is None else update["nis"],
+        "fix_position": position,
+        "posterior": None
+        if posterior is None
+        else {"mean": posterior["mean"], "covariance": posterior["covariance"]},
+    }
 
 
 def summarize(

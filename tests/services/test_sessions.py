@@ -6,7 +6,7 @@ import pytest
 from app.domain.errors import InvalidInput, SessionConflict
 from app.domain.types import Gaussian, GaussianMixture, Measurement
 from app.services.sessions import SessionService
-from app.storage.sessions import MemorySessionStore
+from app.storage.sessions import Committed, MemorySessionStore, SessionRecord
 
 
 def _fix(t: float, x: float, y: float = 0.0, mixture: bool = False) -> Measurement:
@@ -21,6 +21,11 @@ def _fix(t: float, x: float, y: float = 0.0, mixture: bool = False) -> Measureme
     return Measurement(t, np.array([x, y]), err, mix, source={"traversal": "a"})
 
 
+def _both(done: Committed) -> tuple[SessionRecord, dict]:
+    assert done.record is not None
+    return done.record, done.reply
+
+
 @pytest.mark.parametrize("kind", ["spf", "gsf"], ids=["spf", "gsf"])
 def test_session_tracks_a_straight_drive(kind: str) -> None:
     svc = SessionService(MemorySessionStore())
@@ -29,9 +34,10 @@ def test_session_tracks_a_straight_drive(kind: str) -> None:
     out = {}
     for k in range(30):
         t = 0.1 * k
-        rec, out = svc.apply_fix(
+        done = svc.apply_fix(
             rec.id, _fix(t, 10.0 * t + rng.normal(0, 0.5), rng.normal(0, 0.5), kind == "gsf"), 0.0
         )
+        rec, out = done.record, done.reply
     post = out["posterior"]
     assert abs(post["mean"]["speed"] - 10.0) < 3.0
     assert abs(post["mean"]["x"] - 29.0) < 2.0
@@ -46,8 +52,8 @@ def test_session_tracks_a_straight_drive(kind: str) -> None:
 def test_older_frame_is_refused_and_changes_nothing() -> None:
     svc = SessionService(MemorySessionStore())
     rec = svc.create("car", "spf", {})
-    rec, _ = svc.apply_fix(rec.id, _fix(1.0, 0.0), 0.0)
-    rec, _ = svc.apply_fix(rec.id, _fix(2.0, 10.0), 0.0)
+    rec = svc.apply_fix(rec.id, _fix(1.0, 0.0), 0.0).record
+    rec = svc.apply_fix(rec.id, _fix(2.0, 10.0), 0.0).record
     with pytest.raises(SessionConflict, match="older than the session's last"):
         svc.apply_fix(rec.id, _fix(1.5, 5.0), 0.0)
     assert svc.get(rec.id) == rec
@@ -56,19 +62,19 @@ def test_older_frame_is_refused_and_changes_nothing() -> None:
 def test_no_fix_frames_predict() -> None:
     svc = SessionService(MemorySessionStore())
     rec = svc.create("car", "spf", {})
-    rec, out = svc.apply_no_fix(rec.id, 0.5)
+    rec, out = _both(svc.apply_no_fix(rec.id, 0.5))
     assert out["posterior"] is None and rec.state is None
     for k in range(10):
-        rec, _ = svc.apply_fix(rec.id, _fix(1.0 + 0.1 * k, 1.0 * k), 0.0)
-    rec, out = svc.apply_no_fix(rec.id, 3.0)
+        rec = svc.apply_fix(rec.id, _fix(1.0 + 0.1 * k, 1.0 * k), 0.0).record
+    rec, out = _both(svc.apply_no_fix(rec.id, 3.0))
     assert out["update"] is None and out["posterior"]["mean"]["x"] > 9.0
 
 
 def test_long_gap_restarts_the_filter() -> None:
     svc = SessionService(MemorySessionStore())
     rec = svc.create("car", "spf", {})
-    rec, _ = svc.apply_fix(rec.id, _fix(0.0, 0.0), 0.0)
-    rec, out = svc.apply_fix(rec.id, _fix(100.0, 500.0), 0.0)
+    rec = svc.apply_fix(rec.id, _fix(0.0, 0.0), 0.0).record
+    rec, out = _both(svc.apply_fix(rec.id, _fix(100.0, 500.0), 0.0))
     assert out["restarted"] and out["posterior"]["mean"]["x"] == pytest.approx(500.0)
 
 

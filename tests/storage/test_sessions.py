@@ -280,3 +280,171 @@ def test_a_broken_commit_under_a_later_write_is_reported_unknown_not_reapplied(
     finally:
         s.close()
         admin.close()
+
+
+# -- idempotency keys and history -------------------------------------------------------
+
+
+def _bump_change(calls: list[int] | None = None):
+    from app.storage.sessions import Change
+
+    def change(old: SessionRecord) -> Change:
+        if calls is not None:
+            calls.append(old.revision)
+        new = replace(old, n_frames=old.n_frames + 1)
+        return Change(new, {"n": new.n_frames}, {"kind": "fix", "timestamp": float(new.n_frames)})
+
+    return change
+
+
+@pytest.fixture(params=["memory", "redis"], ids=["memory", "redis"])
+def small_store(request: pytest.FixtureRequest):
+    """A store keeping 3 history entries and keys for 0.4 s."""
+    kept = {"history_length": 3, "idempotency_window_s": 0.4}
+    if request.param == "memory":
+        yield MemorySessionStore(ttl_seconds=60, **kept)
+    else:
+        server = request.getfixturevalue("redis_server")
+        prefix = f"t{uuid.uuid4().hex[:6]}:"
+        s = RedisSessionStore(server.url, ttl_seconds=60, prefix=prefix, **kept)
+        yield s
+        s.close()
+
+
+def test_a_resent_key_is_answered_from_the_store_and_changes_nothing(small_store) -> None:
+    from app.storage.sessions import Idempotency, IdempotencyKeyReused
+
+    r = _record()
+    small_store.create(r)
+    calls: list[int] = []
+    first = small_store.commit(r.id, _bump_change(calls), Idempotency("k1", "d1"))
+    again = small_store.commit(r.id, _bump_change(calls), Idempotency("k1", "d1"))
+    assert (first.revision, first.replayed, again.revision, again.replayed) == (1, False, 1, True)
+    assert again.reply == first.reply == {"n": 1} and calls == [0]
+    assert small_store.replay(r.id, Idempotency("k1", "d1")).revision == 1
+    assert small_store.replay(r.id, Idempotency("k2", "d1")) is None
+    with pytest.raises(IdempotencyKeyReused, match="different request"):
+        small_store.commit(r.id, _bump_change(calls), Idempotency("k1", "other body"))
+    other = small_store.commit(r.id, _bump_change(calls), Idempotency("k2", "d2"))
+    assert other.revision == 2 and small_store.get(r.id).revision == 2
+    time.sleep(0.5)  # past the window: the key is forgotten and applies again
+    late = small_store.commit(r.id, _bump_change(calls), Idempotency("k1", "d1"))
+    assert (late.revision, late.replayed) == (3, False)
+
+
+def test_history_keeps_the_last_entries_with_revision_and_key(small_store) -> None:
+    from app.storage.sessions import Idempotency
+
+    r = _record()
+    small_store.create(r)
+    assert small_store.history(r.id).entries == []
+    for k in range(5):
+        small_store.commit(r.id, _bump_change(), Idempotency(f"k{k}", "d") if k % 2 else None)
+    h = small_store.history(r.id)
+    assert (h.revision, h.capacity, h.more) == (5, 3, False)
+    assert [e["revision"] for e in h.entries] == [3, 4, 5]
+    assert [e["idempotency_key"] for e in h.entries] == [None, "k3", None]
+    assert [e["timestamp"] for e in h.entries] == [3.0, 4.0, 5.0]
+    assert all(e["committed_at"] >= r.created_at for e in h.entries)
+    assert [e["revision"] for e in small_store.history(r.id, after=3).entries] == [4, 5]
+    page = small_store.history(r.id, after=2, limit=2)
+    assert [e["revision"] for e in page.entries] == [3, 4] and page.more
+    assert small_store.history(r.id, after=5).entries == []
+    small_store.update(r.id, lambda old: old)  # a bare record leaves no entry
+    assert [e["revision"] for e in small_store.history(r.id).entries] == [3, 4, 5]
+    small_store.delete(r.id)
+    with pytest.raises(UnknownSession):
+        small_store.history(r.id)
+    with pytest.raises(UnknownSession):
+        small_store.replay(r.id, Idempotency("k1", "d"))
+
+
+@pytest.mark.redis
+def test_two_stores_applying_one_key_at_once_commit_it_once(redis_server) -> None:
+    """Replicas A and B get the same key at the same moment (8 rounds of 2 x 4 threads):
+    each round commits once and every answer carries that commit's revision."""
+    from app.storage.sessions import Idempotency
+    from tests.faults import at_once
+
+    prefix = f"t{uuid.uuid4().hex[:6]}:"
+    stores = [RedisSessionStore(redis_server.url, prefix=prefix) for _ in range(2)]
+    r = _record()
+    stores[0].create(r)
+    try:
+        for round_ in range(8):
+            idem = Idempotency(f"key-{round_}", "digest")
+            answers = at_once(8, lambda j, i=idem: stores[j % 2].commit(r.id, _bump_change(), i))
+            assert [a.revision for a in answers] == [round_ + 1] * 8
+            assert sum(not a.replayed for a in answers) == 1
+        h = stores[1].history(r.id)
+        assert [e["idempotency_key"] for e in h.entries] == [f"key-{k}" for k in range(8)]
+        assert stores[0].get(r.id).n_frames == 8
+    finally:
+        for s in stores:
+            s.close()
+
+
+@pytest.fixture
+def cutter(redis_server):
+    from tests.faults import RedisCutter
+
+    c = RedisCutter(redis_server.port)
+    yield c
+    c.close()
+
+
+@pytest.mark.redis
+@pytest.mark.parametrize("where", ["after_exec", "before_exec"], ids=["landed", "not-landed"])
+def test_a_keyed_commit_whose_connection_is_cut_applies_once(redis_server, cutter, where) -> None:
+    """The connection to Redis is cut (a real TCP close by a proxy) right after the EXEC
+    reached Redis (it ran; the reply is lost) or just before (it never ran): the store
+    asks the key's stored reply and answers the commit once, without a 503."""
+    from app.storage.sessions import Idempotency
+
+    prefix = f"t{uuid.uuid4().hex[:6]}:"
+    s = RedisSessionStore(cutter.url, prefix=prefix)
+    other = RedisSessionStore(redis_server.url, prefix=prefix)
+    r = _record()
+    s.create(r)
+    try:
+        getattr(cutter, f"cut_{where}")()
+        done = s.commit(r.id, _bump_change(), Idempotency("k", "d"))
+        assert cutter.cuts == 1 and (done.revision, done.replayed) == (1, False)
+        again = other.commit(r.id, _bump_change(), Idempotency("k", "d"))
+        assert (again.revision, again.replayed) == (1, True)
+        assert [e["revision"] for e in other.history(r.id).entries] == [1]
+        assert other.get(r.id).n_frames == 1
+    finally:
+        s.close()
+        other.close()
+
+
+@pytest.mark.redis
+def test_a_cut_commit_that_cannot_be_checked_is_unknown_and_a_resend_applies_once(
+    redis_server, cutter
+) -> None:
+    """The EXEC ran, its reply was lost and Redis cannot be reached to ask: 503 with
+    outcome unknown. The client re-sends with the same key to the other replica and gets
+    the first commit's revision; nothing is applied twice."""
+    from app.storage.sessions import Idempotency, SessionStoreUnavailable
+
+    prefix = f"t{uuid.uuid4().hex[:6]}:"
+    s = RedisSessionStore(cutter.url, prefix=prefix)
+    other = RedisSessionStore(redis_server.url, prefix=prefix)
+    r = _record()
+    s.create(r)
+    try:
+        cutter.cut_after_exec()
+        cutter.refuse(1.5)
+        with pytest.raises(SessionStoreUnavailable) as err:
+            s.commit(r.id, _bump_change(), Idempotency("k", "d"))
+        assert err.value.detail["outcome"] == "unknown"
+        assert "same Idempotency-Key" in err.value.message
+        again = other.commit(r.id, _bump_change(), Idempotency("k", "d"))
+        assert (again.revision, again.replayed) == (1, True)
+        time.sleep(1.6)
+        assert s.commit(r.id, _bump_change(), Idempotency("k", "d")).replayed
+        assert other.get(r.id).n_frames == 1 and len(other.history(r.id).entries) == 1
+    finally:
+        s.close()
+        other.close()

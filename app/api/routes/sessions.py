@@ -7,16 +7,23 @@ from dataclasses import replace
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile, status
 from pydantic import AfterValidator
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SessionsDep, SettingsDep
+from app.api.idempotency import (
+    REPLAYED_HEADER,
+    IdempotencyKeyHeader,
+    fix_idempotency,
+    frame_idempotency,
+)
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
     MAX_SPEED,
     MAX_YAW_RATE,
     FixIn,
+    HistoryOut,
     OdometryIn,
     SessionCreate,
     SessionOut,
@@ -25,7 +32,7 @@ from app.api.schemas import (
 from app.api.uploads import locate_checked, read_image, require_multipart
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
-from app.storage.sessions import SessionRecord
+from app.storage.sessions import Committed, Idempotency, SessionRecord
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 
@@ -94,20 +101,47 @@ async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
+@router.get("/{session_id}/history", response_model=HistoryOut)
+async def get_history(
+    session_id: str,
+    sessions: SessionsDep,
+    after_revision: Annotated[int, Query(ge=0, description="entries after this revision")] = 0,
+    limit: Annotated[int | None, Query(ge=1, le=100_000, description="at most this many")] = None,
+) -> HistoryOut:
+    """The session's committed updates, oldest first (the last CREDLOC_SESSIONS__HISTORY_LENGTH)."""
+    h = await run_in_threadpool(sessions.history, session_id, after_revision, limit)
+    return HistoryOut.model_validate(h, from_attributes=True)
+
+
+def reply_of(done: Committed, request: Request, response: Response | None) -> dict[str, Any]:
+    """An update's answer; a replay says so in a header (WebSocket: ``replayed``)."""
+    if done.replayed:
+        request.app.state.metrics.idempotent_replays.inc()
+        if response is not None:
+            response.headers[REPLAYED_HEADER] = "true"
+    return {"session_id": done.session_id, "revision": done.revision, **done.reply}
+
+
 @router.post("/{session_id}/fixes")
 async def post_fix(
-    session_id: str, fix: FixIn, sessions: SessionsDep, request: Request
+    session_id: str,
+    fix: FixIn,
+    sessions: SessionsDep,
+    request: Request,
+    response: Response,
+    idempotency_key: IdempotencyKeyHeader = None,
 ) -> dict[str, Any]:
     """Fuse a fix computed elsewhere (position + covariance and/or mixture)."""
     m = measurement_of(fix)
     odo = odometry_of(fix.odometry, fix.timestamp)
     fix_info = {"kind": "client", "position": {"x": fix.position.x, "y": fix.position.y}}
+    idem = fix_idempotency(idempotency_key, fix)
     t0 = time.perf_counter()
-    record, out = await run_in_threadpool(
-        sessions.apply_fix, session_id, m, fix.heading, odo, fix_info
+    done = await run_in_threadpool(
+        sessions.apply_fix, session_id, m, fix.heading, odo, fix_info, idem
     )
     request.app.state.metrics.observe_stages({"filter": (time.perf_counter() - t0) * 1000.0})
-    return {"session_id": record.id, "revision": record.revision, **out}
+    return reply_of(done, request, response)
 
 
 def frame_measurement(
@@ -136,10 +170,14 @@ def process_frame(
     data: bytes,
     timestamp: float,
     odo: Odometry | None,
-) -> dict[str, Any]:
-    """Localize a frame and fuse it into the session (runs in a worker thread)."""
+    idem: Idempotency | None = None,
+) -> tuple[Committed, Any]:
+    """Localize a frame and fuse it into the session (runs in a worker thread); the
+    update and the localization (None: a replay, answered without localizing)."""
     from app.services.fixes import located_to_dict
 
+    if idem is not None and (seen := sessions.replay(session_id, idem)) is not None:
+        return seen, None
     record = sessions.get(session_id)
     located = locate_checked(runtime.locate, data)
     fix = located_to_dict(located)
@@ -147,18 +185,19 @@ def process_frame(
     heading = located.result.winner.pose.heading if located.result.winner else None
     t0 = time.perf_counter()
     if m is None:
-        new, out = sessions.apply_no_fix(session_id, timestamp, odo, fix)
+        done = sessions.apply_no_fix(session_id, timestamp, odo, fix, idem)
     else:
-        new, out = sessions.apply_fix(session_id, m, heading, odo, fix)
+        done = sessions.apply_fix(session_id, m, heading, odo, fix, idem, "frame")
     # the filter stage (load, update, store) joins the frame's localization timings
     located.timings_ms["filter"] = round((time.perf_counter() - t0) * 1000.0, 3)
-    return {"session_id": new.id, "revision": new.revision, "located": located, **out}
+    return done, located
 
 
 @router.post("/{session_id}/frames")
 async def post_frame(
     session_id: str,
     request: Request,
+    response: Response,
     sessions: SessionsDep,
     runtime: RuntimeDep,
     settings: SettingsDep,
@@ -172,18 +211,20 @@ async def post_frame(
         float | None, Form(ge=-MAX_YAW_RATE, le=MAX_YAW_RATE, allow_inf_nan=False)
     ] = None,
     yaw_rate_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.05,
+    idempotency_key: IdempotencyKeyHeader = None,
 ) -> dict[str, Any]:
     """Localize a frame and fuse it into the session's filter; returns fix and posterior."""
     require_multipart(request.headers.get("content-type"))
     data = await read_image(image, settings.limits.content_types)
-    odo = odometry_of(
-        OdometryIn(speed=speed, speed_std=speed_std, yaw_rate=yaw_rate, yaw_rate_std=yaw_rate_std),
-        timestamp,
+    odometry = OdometryIn(
+        speed=speed, speed_std=speed_std, yaw_rate=yaw_rate, yaw_rate_std=yaw_rate_std
     )
+    idem = frame_idempotency(idempotency_key, timestamp, odometry, data)
     runtime.maybe_follow_current()
-    out = await run_in_threadpool(
-        process_frame, sessions, runtime, session_id, data, timestamp, odo
-    )
-    located = out.pop("located")
-    request.app.state.metrics.observe_located(located)
-    return out
+    done, located = await run_in_threadpool(
+        process_frame, sessions, runtime, session_id, data, timestamp,
+        odometry_of(odometry, timestamp), idem,
+    )  # fmt: skip
+    if located is not None:
+        request.app.state.metrics.observe_located(located)
+    return reply_of(done, request, response)

@@ -25,6 +25,7 @@ from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import ApiError, error_body
+from app.api.idempotency import KeyText, frame_idempotency
 from app.api.routes.sessions import odometry_of, process_frame
 from app.api.schemas import OdometryIn, Timestamp
 from app.domain.errors import CredlocError
@@ -59,17 +60,17 @@ class FrameHeader(BaseModel):
 
     timestamp: Timestamp
     odometry: OdometryIn | None = None
+    idempotency_key: KeyText | None = None
 
 
-def _header(text: str) -> tuple[float, Any]:
+def _header(text: str) -> FrameHeader:
     try:
         head = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"the frame header is not JSON ({exc})") from exc
     if not isinstance(head, dict) or "timestamp" not in head:
         raise ValueError("a frame header is a JSON object with a 'timestamp'")
-    h = FrameHeader.model_validate(head)  # ValidationError (a ValueError) names the field
-    return h.timestamp, odometry_of(h.odometry, h.timestamp)
+    return FrameHeader.model_validate(head)  # ValidationError (a ValueError) names the field
 
 
 @router.websocket("/v1/sessions/{session_id}/stream")
@@ -96,24 +97,37 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
             if len(item) == 2:  # an error decided on arrival, kept in order
                 await send(item[1])
                 continue
-            seq, t, odo, data = item
+            seq, head, data = item
             try:
-                runtime.maybe_follow_current()
-                out = await run_in_threadpool(
-                    process_frame, sessions, runtime, session_id, data, t, odo
-                )
-                located = out.pop("located")
-                app.state.metrics.observe_located(located)
-                await send({"type": "posterior", "seq": seq, **out})
+                await send(await frame_reply(seq, head, data))
             except Exception as exc:  # one bad frame must not end the stream
                 await send(_error_reply(seq, exc))
+
+    async def frame_reply(seq: int, head: FrameHeader, data: bytes) -> dict[str, Any]:
+        idem = frame_idempotency(head.idempotency_key, head.timestamp, head.odometry, data)
+        odo = odometry_of(head.odometry, head.timestamp)
+        runtime.maybe_follow_current()
+        done, located = await run_in_threadpool(
+            process_frame, sessions, runtime, session_id, data, head.timestamp, odo, idem
+        )
+        if located is None:
+            app.state.metrics.idempotent_replays.inc()
+        else:
+            app.state.metrics.observe_located(located)
+        reply = {"session_id": done.session_id, "revision": done.revision, **done.reply}
+        return {
+            "type": "posterior",
+            "seq": seq,
+            **reply,
+            **({"replayed": True} if done.replayed else {}),
+        }
 
     async def reply_in_order(seq: int, exc: Exception) -> None:
         await queue.put((seq, _error_reply(seq, exc)))  # waits behind queued frames
 
     task = asyncio.create_task(worker())
     seq = 0
-    pending: tuple[int, float, Any] | None = None  # a good header waiting for its image
+    pending: tuple[int, FrameHeader] | None = None  # a good header waiting for its image
     skip_image = False  # the image after a bad header belongs to an answered frame
     try:
         while True:
@@ -126,7 +140,7 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
                 seq += 1
                 pending, skip_image = None, False
                 try:
-                    pending = (seq, *_header(msg["text"]))
+                    pending = (seq, _header(msg["text"]))
                 except (ValueError, ValidationError) as exc:
                     skip_image = True
                     await reply_in_order(seq, exc)
@@ -138,12 +152,12 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
                 seq += 1
                 await reply_in_order(seq, ValueError("send the JSON header before each image"))
                 continue
-            (fseq, t, odo), pending = pending, None
+            (fseq, head), pending = pending, None
             try:
-                queue.put_nowait((fseq, t, odo, msg.get("bytes") or b""))
+                queue.put_nowait((fseq, head, msg.get("bytes") or b""))
             except asyncio.QueueFull:
                 app.state.metrics.ws_overflow.inc()
-                await send({"type": "overflow", "seq": fseq, "timestamp": t,
+                await send({"type": "overflow", "seq": fseq, "timestamp": head.timestamp,
                             "message": f"server queue full ({queue.maxsize} frames): frame not processed, slow down"})  # fmt: skip
     except WebSocketDisconnect:
         pass
