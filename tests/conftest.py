@@ -60,10 +60,15 @@ def wait_for_port(port: int, timeout: float = 60.0, proc: subprocess.Popen | Non
 
 
 class RedisServer:
-    """A real redis-server on a free loopback port, restartable (for persistence tests)."""
+    """A real redis-server on a free loopback port, restartable (for persistence tests).
 
-    def __init__(self, workdir: Path) -> None:
+    ``appendfsync`` is Redis's default ``everysec``: a SIGKILL may lose the last ~2 s of
+    writes (Redis postpones the AOF write while a slow fsync runs); a test that kills it
+    right after writing and expects them back asks for ``always``."""
+
+    def __init__(self, workdir: Path, appendfsync: str = "everysec") -> None:
         self.workdir = workdir
+        self.appendfsync = appendfsync
         self.port = free_port()
         self.proc: subprocess.Popen | None = None
 
@@ -76,7 +81,8 @@ class RedisServer:
         assert binary, "redis-server not installed"
         self.proc = subprocess.Popen(
             [binary, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.workdir),
-             "--save", "", "--appendonly", "yes", "--protected-mode", "no"],
+             "--save", "", "--appendonly", "yes", "--appendfsync", self.appendfsync,
+             "--protected-mode", "no"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         wait_for_port(self.port, 20, self.proc)

@@ -246,7 +246,7 @@ def test_a_dead_session_store_gives_json_503_and_the_session_resumes(
 
     if not shutil.which("redis-server"):
         pytest.skip("redis-server not installed (CI installs it)")
-    server = RedisServer(tmp_path)
+    server = RedisServer(tmp_path, appendfsync="always")  # SIGKILL right after the writes
     server.start()
     fix = {"covariance": [[1, 0], [0, 1]], "heading": 0.0}
     try:

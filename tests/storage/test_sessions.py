@@ -185,7 +185,7 @@ def test_redis_down_gives_unavailable_and_a_restart_continues_the_session(
     from app.storage.sessions import SessionStoreUnavailable
     from tests.conftest import RedisServer
 
-    server = RedisServer(tmp_path)
+    server = RedisServer(tmp_path, appendfsync="always")  # SIGKILL right after the writes
     server.start()
     s = RedisSessionStore(server.url, ttl_seconds=60)
     try:
