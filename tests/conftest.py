@@ -156,17 +156,22 @@ def gardens_point_held_out(
 
 @pytest.fixture(scope="session")
 def gardens_point_map(
-    gardens_point_features: Path, tmp_path_factory: pytest.TempPathFactory
+    gardens_point_dir: Path,
+    request: pytest.FixtureRequest,
+    tmp_path_factory: pytest.TempPathFactory,
 ) -> Path:
     """Gardens Point with features, indexes and one error-model version: a servable map.
 
     Built once per test session (features reused, then the cross-validation); tests
-    that change the map copy it first.
+    that change the map copy it first. ``CREDLOC_TEST_GP_MAP=<dir>`` uses one built
+    before (a copy of this fixture's output), for quicker local runs.
     """
+    if prebuilt := os.environ.get("CREDLOC_TEST_GP_MAP"):
+        return Path(prebuilt)
     from app.pipeline.modelbuild import build_error_models
 
     out = tmp_path_factory.mktemp("gpmap") / "gardens_point"
-    shutil.copytree(gardens_point_features, out)
+    shutil.copytree(request.getfixturevalue("gardens_point_features"), out)
     build_error_models(out, self_check=False)
     return out
 
