@@ -60,10 +60,15 @@ def wait_for_port(port: int, timeout: float = 60.0, proc: subprocess.Popen | Non
 
 
 class RedisServer:
-    """A real redis-server on a free loopback port, restartable (for persistence tests)."""
+    """A real redis-server on a free loopback port, restartable (for persistence tests).
 
-    def __init__(self, workdir: Path) -> None:
+    ``appendfsync`` is Redis's default ``everysec``: a SIGKILL may lose the last ~2 s of
+    writes (Redis postpones the AOF write while a slow fsync runs); a test that kills it
+    right after writing and expects them back asks for ``always``."""
+
+    def __init__(self, workdir: Path, appendfsync: str = "everysec") -> None:
         self.workdir = workdir
+        self.appendfsync = appendfsync
         self.port = free_port()
         self.proc: subprocess.Popen | None = None
 
@@ -76,7 +81,8 @@ class RedisServer:
         assert binary, "redis-server not installed"
         self.proc = subprocess.Popen(
             [binary, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.workdir),
-             "--save", "", "--appendonly", "yes", "--protected-mode", "no"],
+             "--save", "", "--appendonly", "yes", "--appendfsync", self.appendfsync,
+             "--protected-mode", "no"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         wait_for_port(self.port, 20, self.proc)
@@ -150,24 +156,34 @@ def gardens_point_held_out(
 
 @pytest.fixture(scope="session")
 def gardens_point_map(
-    gardens_point_features: Path, tmp_path_factory: pytest.TempPathFactory
+    gardens_point_dir: Path,
+    request: pytest.FixtureRequest,
+    tmp_path_factory: pytest.TempPathFactory,
 ) -> Path:
     """Gardens Point with features, indexes and one error-model version: a servable map.
 
     Built once per test session (features reused, then the cross-validation); tests
-    that change the map copy it first.
+    that change the map copy it first. ``CREDLOC_TEST_GP_MAP=<dir>`` uses one built
+    before (a copy of this fixture's output), for quicker local runs.
     """
+    if prebuilt := os.environ.get("CREDLOC_TEST_GP_MAP"):
+        return Path(prebuilt)
     from app.pipeline.modelbuild import build_error_models
 
     out = tmp_path_factory.mktemp("gpmap") / "gardens_point"
-    shutil.copytree(gardens_point_features, out)
+    shutil.copytree(request.getfixturevalue("gardens_point_features"), out)
     build_error_models(out, self_check=False)
     return out
 
 
 @pytest.fixture(scope="session")
 def sim_tiny_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The simulator's ``tiny`` preset, built and with error models (no shared data needed)."""
+    """The simulator's ``tiny`` preset, built and with error models (no shared data needed).
+
+    ``CREDLOC_TEST_TINY_MAP=<dir>`` uses one built before (``tests/build_tiny_map.py``)
+    instead, for quicker local runs; read-only like this one."""
+    if prebuilt := os.environ.get("CREDLOC_TEST_TINY_MAP"):
+        return Path(prebuilt)
     from app.pipeline.mapbuild import build_map
     from app.pipeline.modelbuild import build_error_models
     from app.sim.presets import simulate_bundle
