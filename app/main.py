@@ -20,6 +20,7 @@ from app.api.routes import (
     localize,
     map_data,
     metrics_summary,
+    session_events,
     sessions,
     stream,
 )
@@ -31,6 +32,7 @@ from app.services.localizer import LocalizerConfig
 from app.services.rebuild import RebuildManager, cli_command
 from app.services.runtime import MapRuntime
 from app.services.sessions import SessionDefaults, SessionService
+from app.storage.session_feed import make_session_feed
 from app.storage.sessions import MemorySessionStore, RedisSessionStore, make_session_store
 
 log = logging.getLogger("credloc")
@@ -50,7 +52,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = session_store(settings)
-        app.state.sessions = SessionService(store, session_defaults(settings))
+        feed = app.state.feed = make_session_feed(settings.session_store)
+        app.state.sessions = SessionService(store, session_defaults(settings), feed)
         runtime = await run_in_threadpool(load_runtime, settings)
         app.state.runtime = runtime
         app.state.rebuilds = RebuildManager(
@@ -63,6 +66,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.runtime = None
             runtime.close()
             store.close()
+            feed.close()
 
     app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
@@ -73,7 +77,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.limits.max_upload_bytes)
     for module in (health, localize, sessions, stream, admin):
         app.include_router(module.router)
-    for module in (map_data, error_models, metrics_summary):
+    for module in (map_data, error_models, metrics_summary, session_events):
         app.include_router(module.router)
     if settings.ui.enabled:
         install_ui(app)

@@ -12,6 +12,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.api.schemas import HistoryEntry
+
 
 class Closed(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -350,3 +352,30 @@ class MapInfoOut(BaseModel):
     served_traversals: list[str]
     error_model_version: str | None
     stages: list[str]
+
+
+# -- sessions: list and live feed ----------------------------------------------------
+class SessionSummary(Closed):
+    id: str
+    vehicle_id: str
+    filter: str
+    created_at: float
+    updated_at: float
+    revision: int
+    n_frames: int
+    last_timestamp: float | None
+
+
+class SessionsOut(Closed):
+    sessions: list[SessionSummary] = Field(description="most recently updated first")
+    truncated: bool = Field(description="more sessions exist than the limit returned")
+
+
+class SessionEvent(HistoryEntry):
+    """One committed update as the live feed sends it: the history entry, its session
+    and the NIS gate it was judged against."""
+
+    session_id: str
+    chi2_threshold: float | None = Field(
+        description="the chi-square gate on NIS for this update (null: no update)"
+    )

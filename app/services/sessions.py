@@ -33,8 +33,10 @@ from app.domain.filters import (
     filter_state_to_dict,
 )
 from app.domain.filters.credibility import belief_position, credible_area
+from app.domain.filters.integrity import chi2_threshold
 from app.domain.filters.start import Anchor, motion_between, unknown_motion
 from app.domain.types import Measurement
+from app.storage.session_feed import SessionFeed
 from app.storage.sessions import (
     Change,
     Committed,
@@ -86,9 +88,15 @@ def build_config(
 
 
 class SessionService:
-    def __init__(self, store: SessionStore, defaults: SessionDefaults | None = None) -> None:
+    def __init__(
+        self,
+        store: SessionStore,
+        defaults: SessionDefaults | None = None,
+        feed: SessionFeed | None = None,
+    ) -> None:
         self.store = store
         self.defaults = defaults or SessionDefaults()
+        self.feed = feed  # where committed updates are announced (live streams)
         self._filters: dict[str, SigmaPointFilter | GaussianSumFilter] = {}
 
     def _filter(self, config: SpfConfig | GsfConfig) -> SigmaPointFilter | GaussianSumFilter:
@@ -158,7 +166,26 @@ class SessionService:
             new = mutate(old)
             return Change(new, dict(out), history_entry(kind, timestamp, out))
 
-        return self.store.commit(session_id, change, idem)
+        done = self.store.commit(session_id, change, idem)
+        if self.feed is not None and not done.replayed and done.record is not None:
+            self.feed.publish(session_id, feed_event(done, kind, timestamp, out, idem))
+        return done
+
+    def events(self, session_id: str, after: int = 0) -> list[dict[str, Any]]:
+        """The history after ``after`` as the live feed sends updates (:func:`feed_event`):
+        each entry with its session and, where it has a NIS, the session's gate."""
+        record = self.store.get(session_id)
+        config, _ = self._load(record)
+        spf = config if isinstance(config, SpfConfig) else config.spf
+        gate = chi2_threshold(spf.gate_level, 2)  # what the filter gates a 2-D fix with
+        return [
+            {**e, "session_id": session_id, "chi2_threshold": None if e["nis"] is None else gate}
+            for e in self.store.history(session_id, after, None).entries
+        ]
+
+    def records(self, limit: int = 1000) -> tuple[list[SessionRecord], bool]:
+        """Live sessions, most recently updated first (the admin list)."""
+        return self.store.records(limit)
 
     def apply_fix(
         self,
@@ -298,6 +325,23 @@ def _advance(
         n_frames=old.n_frames + 1,
         last=dict(out),
     )
+
+
+def feed_event(
+    done: Committed, kind: str, timestamp: float, out: dict[str, Any], idem: Idempotency | None
+) -> dict[str, Any]:
+    """A committed update as the live feed announces it: its history entry as stored
+    (revision, commit time, key first), its session and the NIS gate it was judged by."""
+    assert done.record is not None
+    update = out.get("update")
+    return {
+        "revision": done.revision,
+        "committed_at": done.record.updated_at,
+        "idempotency_key": None if idem is None else idem.key,
+        **history_entry(kind, timestamp, out),
+        "session_id": done.session_id,
+        "chi2_threshold": None if update is None else update["chi2_threshold"],
+    }
 
 
 def history_entry(kind: str, timestamp: float, out: dict[str, Any]) -> dict[str, Any]:

@@ -298,6 +298,21 @@ class RedisSessionStore:
             )
         )
 
+    def records(self, limit: int) -> tuple[list[SessionRecord], bool]:
+        """Live sessions (SCAN + MGET), most recently updated first, at most ``limit``."""
+
+        def read() -> list[SessionRecord]:
+            keys = list(self.client.scan_iter(match=f"{self.prefix}*", count=500))
+            out = []
+            for i in range(0, len(keys), 500):
+                for raw in self.client.mget(keys[i : i + 500]):
+                    if raw is not None:  # expired between SCAN and MGET
+                        out.append(SessionRecord.from_json(raw))
+            return out
+
+        live = sorted(self._call(read), key=lambda r: -r.updated_at)
+        return live[:limit], len(live) > limit
+
     def ping(self) -> bool:
         try:
             return bool(self._call(self.client.ping))

@@ -67,6 +67,7 @@ class SessionStore(Protocol):
     def replay(self, session_id: str, idem: Idempotency) -> Committed | None: ...
     def history(self, session_id: str, after: int = 0, limit: int | None = None) -> History: ...
     def count(self) -> int: ...
+    def records(self, limit: int) -> tuple[list[SessionRecord], bool]: ...
     def ping(self) -> bool: ...
     def close(self) -> None: ...
 
@@ -184,6 +185,14 @@ class MemorySessionStore:
         with self._guard:
             self._purge()
             return len(self._records)
+
+    def records(self, limit: int) -> tuple[list[SessionRecord], bool]:
+        """Live sessions, most recently updated first, at most ``limit``; and whether
+        more exist."""
+        with self._guard:
+            self._purge()
+            live = sorted((r for r, _ in self._records.values()), key=lambda r: -r.updated_at)
+        return live[:limit], len(live) > limit
 
     def ping(self) -> bool:
         return True

@@ -69,7 +69,10 @@ def response_schema(doc: Schema, method: str, template: str, status: int) -> Sch
     resp = op.get("responses", {}).get(str(status))
     if resp is None:
         return None
-    return resp.get("content", {}).get("application/json", {}).get("schema")
+    content = resp.get("content", {})
+    if "text/event-stream" in content:  # each event's data (see routes/session_events.py)
+        return content["text/event-stream"].get("x-sse-data")
+    return content.get("application/json", {}).get("schema")
 
 
 def validator(doc: Schema, schema: Schema) -> Any:

@@ -231,3 +231,20 @@ def test_page_weight() -> None:
         weight = len(html.encode()) + sum((UI_DIR / a).stat().st_size for a in assets)
         assert weight <= PAGE_WEIGHT_LIMIT, (page.name, weight)
         assert not re.search(r'(?:src|href)="(?:https?:)?//', html), page.name
+
+
+def test_the_session_list_needs_the_token_and_is_newest_first(
+    client: TestClient, doc: dict
+) -> None:
+    ids = [client.post("/v1/sessions", json={"vehicle_id": f"v{i}"}).json()["id"] for i in range(2)]
+    fix = {"timestamp": 1.0, "position": {"x": 1.0, "y": 2.0}, "covariance": [[1, 0], [0, 1]]}
+    assert client.post(f"/v1/sessions/{ids[0]}/fixes", json=fix).status_code == 200
+    listed = check(doc, "get", "/v1/sessions", client.get("/v1/sessions", headers=AUTH))
+    order = [s["id"] for s in listed["sessions"]]
+    assert order.index(ids[0]) < order.index(ids[1]) and not listed["truncated"]
+    assert (
+        check(doc, "get", "/v1/sessions", client.get("/v1/sessions"))["error"]["code"]
+        == "unauthorized"
+    )
+    one = client.get("/v1/sessions", headers=AUTH, params={"limit": 1}).json()
+    assert len(one["sessions"]) == 1 and one["truncated"]

@@ -235,3 +235,40 @@ def test_health_page_reads_readiness_and_metrics(watch: Watch, server: Server, d
     assert served in page.inner_text("#served")
     assert "extract" in page.inner_text("#stages")  # the localize test's stages
     watch.close(doc)
+
+
+def ellipse_of(page: Any) -> np.ndarray:
+    (d,) = svg_paths(page, "cl-post-ellipse")
+    return to_map(page, polyline_points(d))
+
+
+def test_replay_moves_the_vehicle_live(watch: Watch, server: Server, doc: dict) -> None:
+    page = watch.page
+    page.goto(f"{server.base}/ui/sessions.html")
+    wait_until(page, "window.credloc && credloc.sessionsReady")
+    page.click("#replay")
+    wait_until(page, "credloc.rendered && credloc.rendered.means >= 3", 120)
+    early = page.evaluate("credloc.rendered")
+    ring_early = ellipse_of(page)
+    wait_until(page, "credloc.replayed === 24 && credloc.rendered.revision === 24", 240)
+    late = page.evaluate("credloc.rendered")
+    assert late["points"] > early["points"] and late["means"] > early["means"]
+    ring = ellipse_of(page)
+    moved = np.linalg.norm(ring.mean(axis=0) - ring_early.mean(axis=0))
+    assert moved > 2.0, moved  # the vehicle drove on (24 frames of ~1 m)
+    # the ellipse is the latest posterior's, as the API has it, at the chi-square 0.95 level
+    sid = page.evaluate("credloc.watching")
+    last = httpx.get(f"{server.base}/v1/sessions/{sid}/history").json()["entries"][-1]
+    mean = np.array([last["posterior"]["mean"]["x"], last["posterior"]["mean"]["y"]])
+    cov = np.asarray(last["posterior"]["covariance"])[:2, :2]
+    d = ring - mean
+    maha = np.sqrt(np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d))
+    px = 1.0 / 2.0 ** page.evaluate("credloc.state.map.getZoom()")
+    tol = 1.5 * px / math.sqrt(np.linalg.eigvalsh(cov)[0])
+    assert np.all(np.abs(maha - math.sqrt(-2 * math.log(0.05))) <= tol)
+    # the NIS plot is the history's NIS, the gate the updates' chi-square threshold
+    nis = page.evaluate("credloc.nisData")
+    entries = httpx.get(f"{server.base}/v1/sessions/{sid}/history").json()["entries"]
+    assert nis[1] == [e["nis"] for e in entries if e["nis"] is not None]
+    assert len(set(nis[2])) == 1 and nis[2][0] > 0
+    watch.close(doc)

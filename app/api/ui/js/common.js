@@ -80,7 +80,7 @@ credloc.api = {
 // ---- page chrome --------------------------------------------------------------------
 const PAGES = [
   ["localize", "/ui", "Localize"],
-  // ["sessions", "/ui/sessions.html", "Sessions"], with the live session feed
+  ["sessions", "/ui/sessions.html", "Sessions"],
   ["models", "/ui/models.html", "Error models"],
   ["health", "/ui/health.html", "Health"],
 ];
