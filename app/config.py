@@ -55,6 +55,16 @@ class FilterSettings(BaseModel):
 class SessionSettings(BaseModel):
     ttl_seconds: float = Field(3600.0, gt=0)
     ws_queue: int = Field(8, ge=1, le=1024, description="frames buffered per WebSocket")
+    history_length: int = Field(
+        1000, ge=0, le=100_000, description="updates kept per session for /history (0: none)"
+    )
+    idempotency_window_s: float = Field(
+        300.0, gt=0, le=7 * 86400, description="how long an Idempotency-Key's reply is kept"
+    )
+
+
+class UiSettings(BaseModel):
+    enabled: bool = Field(True, description="serve the web console at /ui (read-only pages)")
 
 
 class Settings(BaseSettings):
@@ -69,6 +79,7 @@ class Settings(BaseSettings):
     localizer: LocalizerSettings = LocalizerSettings()
     filter: FilterSettings = FilterSettings()
     sessions: SessionSettings = SessionSettings()
+    ui: UiSettings = UiSettings()
 
     @property
     def is_default_map(self) -> bool:
