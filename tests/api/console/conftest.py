@@ -14,9 +14,27 @@ from typing import Any
 
 import pytest
 
+from tests.api.console.report import FIGURES
 from tests.conftest import free_port, wait_for_port
 
 TOKEN = "console-test-token"
+
+
+class _Figures:
+    def pytest_terminal_summary(self, terminalreporter: Any) -> None:
+        if not FIGURES:
+            return
+        terminalreporter.section("console figures (measured, not asserted)")
+        for line in FIGURES:
+            terminalreporter.write_line(line)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _report_figures(request: pytest.FixtureRequest) -> None:
+    if not request.config.pluginmanager.has_plugin("credloc-console-figures"):
+        request.config.pluginmanager.register(_Figures(), "credloc-console-figures")
+
+
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
     "--no-sandbox", "--disable-gpu", "--disable-background-networking",

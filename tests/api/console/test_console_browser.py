@@ -6,7 +6,9 @@ in the OpenAPI schema."""
 from __future__ import annotations
 
 import math
+import os
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -18,6 +20,7 @@ import pytest
 from app.domain.error_model.contours import mixture_logpdf
 from app.domain.types import GaussianMixture
 from tests.api.console.conftest import Server, wait_until
+from tests.api.console.report import FIGURES
 from tests.api.console.schema_paths import path_in_schema, response_schema
 
 LEVELS = ("0.5", "0.68", "0.95")  # bounded on a map of a few dozen frames (0.997 is not)
@@ -113,8 +116,9 @@ def test_localize_draws_the_replys_regions(
     page.goto(f"{server.base}/ui?levels={','.join(LEVELS)}")
     wait_until(page, "window.credloc && credloc.firstRenderMs !== undefined")
     first_render = page.evaluate("credloc.firstRenderMs")
-    print(
-        f"\nfirst render of the localize page (navigation -> tracks drawn): {first_render:.0f} ms"
+    FIGURES.append(
+        f"first render of /ui on the test map (navigation -> tracks drawn): {first_render:.0f} ms"
+        f" (load {os.getloadavg()[0]:.1f})"
     )
     assert page.eval_on_selector_all("path.cl-track", "els => els.length") == 3  # database only
     with page.expect_response(lambda r: r.url.endswith("/v1/localize")) as resp:
@@ -246,12 +250,17 @@ def test_replay_moves_the_vehicle_live(watch: Watch, server: Server, doc: dict) 
     page = watch.page
     page.goto(f"{server.base}/ui/sessions.html")
     wait_until(page, "window.credloc && credloc.sessionsReady")
+    t0 = time.perf_counter()
     page.click("#replay")
     wait_until(page, "credloc.rendered && credloc.rendered.means >= 3", 120)
     early = page.evaluate("credloc.rendered")
     ring_early = ellipse_of(page)
     wait_until(page, "credloc.replayed === 24 && credloc.rendered.revision === 24", 240)
     late = page.evaluate("credloc.rendered")
+    FIGURES.append(
+        f"replay on the test map: 24 frames localized, fused and drawn from the feed in "
+        f"{time.perf_counter() - t0:.1f} s (load {os.getloadavg()[0]:.1f})"
+    )
     assert late["points"] > early["points"] and late["means"] > early["means"]
     ring = ellipse_of(page)
     moved = np.linalg.norm(ring.mean(axis=0) - ring_early.mean(axis=0))
