@@ -50,6 +50,13 @@ class Metrics:
             registry=r,
         )
         self.sessions = Gauge("credloc_live_sessions", "sessions in the session store", registry=r)
+        self.feature_cache = Gauge(
+            "credloc_feature_cache",
+            "map-feature cache of the served localizer: hits and misses since it was built, "
+            "entries, bytes and max_bytes (CREDLOC_LOCALIZER__FEATURE_CACHE_MB)",
+            ["kind"],
+            registry=r,
+        )
         self.ws_overflow = Counter(
             "credloc_ws_overflow_total",
             "WebSocket frames refused because the queue was full",
@@ -77,9 +84,12 @@ class Metrics:
         winner = located.result.winner
         self.observe_localization(located.result.status, winner.n_kpm if winner else None)
 
-    def render(self, live_sessions: int | None) -> Response:
+    def render(self, live_sessions: int | None, feature_cache: Any = None) -> Response:
         if live_sessions is not None:
             self.sessions.set(live_sessions)
+        if feature_cache is not None:  # a storage.features.CacheStats
+            for kind in ("hits", "misses", "entries", "bytes", "max_bytes"):
+                self.feature_cache.labels(kind).set(getattr(feature_cache, kind))
         return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
 
 

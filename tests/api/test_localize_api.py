@@ -59,6 +59,10 @@ def test_localize_a_map_image(client: TestClient, gardens_point_map: Path) -> No
         'credloc_localizations_total{status="ok"}' in metrics and "credloc_n_kpm_bucket" in metrics
     )
     assert 'credloc_stage_seconds_count{stage="extract"}' in metrics
+    assert 'credloc_stage_seconds_count{stage="read"}' in metrics  # the candidates' features
+    cache = {line.split("}")[0].split('"')[1]: float(line.split()[-1])
+             for line in metrics.splitlines() if line.startswith("credloc_feature_cache{")}  # fmt: skip
+    assert cache["misses"] >= 1 and 0 < cache["bytes"] <= cache["max_bytes"]
 
 
 def test_model_choice_drops_the_other_model(client: TestClient, gardens_point_map: Path) -> None:

@@ -54,4 +54,6 @@ async def metrics(request: Request) -> Response:
     """Prometheus metrics."""
     sessions = getattr(request.app.state, "sessions", None)
     live = await run_in_threadpool(sessions.count) if sessions is not None else None
-    return request.app.state.metrics.render(live)
+    runtime = getattr(request.app.state, "runtime", None)
+    cache = runtime.locate.localizer.cache.stats() if runtime is not None else None
+    return request.app.state.metrics.render(live, cache)
