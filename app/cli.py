@@ -246,7 +246,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
         open_bundle(settings.map_dir, require=("features", "index"))
     make_session_store(settings.session_store, settings.sessions.ttl_seconds).close()
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=settings.log_level)
+    # a WebSocket message over an image and its header is closed by uvicorn (1009); the
+    # stream refuses smaller ones over the limits itself, with an error reply
+    ws_max = settings.limits.max_upload_bytes + settings.limits.max_ws_text_bytes
+    uvicorn.run(create_app(settings), host=args.host, port=args.port,
+                log_level=settings.log_level, ws_max_size=ws_max)  # fmt: skip
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -23,6 +24,9 @@ class LimitSettings(BaseModel):
     max_upload_bytes: int = Field(15 * 1024 * 1024, gt=0, description="413 above this")
     max_pixels: int = Field(40_000_000, gt=0, description="422 above this many pixels")
     max_side: int = Field(12_000, gt=0, description="422 when either side exceeds this")
+    max_ws_text_bytes: int = Field(
+        65_536, gt=0, description="a WebSocket text message (frame header) over this is refused"
+    )
     content_types: tuple[str, ...] = (
         "image/jpeg",
         "image/png",
@@ -30,6 +34,21 @@ class LimitSettings(BaseModel):
         "image/bmp",
         "image/tiff",
         "application/octet-stream",
+    )
+
+
+class RateLimitSettings(BaseModel):
+    requests_per_s: float = Field(
+        50.0, ge=0, description="sustained requests (and WebSocket frames) per client; 0: off"
+    )
+    burst: int = Field(100, ge=1, description="requests a client may send at once")
+    key: Literal["api_key_or_ip", "ip"] = Field(
+        "api_key_or_ip",
+        description="a client is its X-API-Key, else its address; or always its address",
+    )
+    api_key_header: str = Field("X-API-Key", min_length=1)
+    trusted_proxies: tuple[str, ...] = Field(
+        (), description="proxy addresses / CIDRs whose X-Forwarded-For names the client"
     )
 
 
@@ -75,6 +94,10 @@ class Settings(BaseSettings):
     localizer: LocalizerSettings = LocalizerSettings()
     filter: FilterSettings = FilterSettings()
     sessions: SessionSettings = SessionSettings()
+    rate_limit: RateLimitSettings = RateLimitSettings()
+    cors_origins: tuple[str, ...] = Field(
+        (), description="origins allowed cross-origin (CORS); none by default (CORS off)"
+    )
 
     @property
     def is_default_map(self) -> bool:

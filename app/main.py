@@ -8,11 +8,14 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
 from app import __version__
 from app.api.errors import install_error_handlers
 from app.api.metrics import Metrics, install_metrics
+from app.api.openapi import complete_openapi
+from app.api.ratelimit import Limit, RateLimiter, RateLimitMiddleware
 from app.api.routes import admin, health, localize, sessions, stream
 from app.api.uploads import BodyLimitMiddleware
 from app.config import Settings, get_settings
@@ -61,8 +64,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     install_metrics(app, app.state.metrics)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.limits.max_upload_bytes)
+    if settings.cors_origins:  # off unless origins are named
+        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins),
+                           allow_methods=["GET", "POST", "DELETE"],
+                           allow_headers=["Content-Type", "Idempotency-Key", "Authorization",
+                                          settings.rate_limit.api_key_header])  # fmt: skip
+    app.state.rate_limiter = rate_limiter(settings)
+    app.add_middleware(RateLimitMiddleware, limiter=app.state.rate_limiter)  # outermost
     for module in (health, localize, sessions, stream, admin):
         app.include_router(module.router)
+    complete_openapi(app)
     return app
 
 
@@ -71,6 +82,12 @@ def session_store(settings: Settings) -> MemorySessionStore | RedisSessionStore:
     return make_session_store(
         settings.session_store, s.ttl_seconds, s.history_length, s.idempotency_window_s
     )
+
+
+def rate_limiter(settings: Settings) -> RateLimiter:
+    r = settings.rate_limit
+    return RateLimiter(Limit(r.requests_per_s, r.burst, r.key, r.api_key_header.lower(),
+                             r.trusted_proxies))  # fmt: skip
 
 
 def load_runtime(settings: Settings) -> MapRuntime:

@@ -1,9 +1,11 @@
-# credloc service image: CPU torch, non-root user, health check.
+# credloc service image: CPU torch, non-root user, health check. Caches go to /tmp: compose
+# runs it on a read-only root filesystem with the map read-only but for error_models/, records/.
 # Build from the repository root:  docker build -f docker/Dockerfile -t credloc .
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
-    CREDLOC_MAP_DIR=/data/map
+    CREDLOC_MAP_DIR=/data/map \
+    MPLCONFIGDIR=/tmp/matplotlib XDG_CACHE_HOME=/tmp/cache
 RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 curl \
     && rm -rf /var/lib/apt/lists/*
 

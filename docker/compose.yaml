@@ -1,5 +1,7 @@
-# Two credloc replicas sharing one Redis session store and one map volume (read-write:
-# admin rebuilds write new error-model versions into it, and both replicas follow CURRENT).
+# Two credloc replicas sharing one Redis session store and one map volume. The map is
+# mounted read-only except error_models/ and records/ (admin rebuilds write new
+# error-model versions there, and both replicas follow CURRENT); the containers run as
+# a non-root user on a read-only root filesystem.
 # Build the map first (credloc simulate / import + build-map + build-error-models) into ./map.
 services:
   redis:
@@ -21,8 +23,17 @@ services:
       CREDLOC_MAP_DIR: /data/map
       CREDLOC_SESSION_STORE: redis://redis:6379/0
       CREDLOC_ADMIN_TOKEN: ${CREDLOC_ADMIN_TOKEN:?set an admin token}
+    # the map (images, features, indexes) read-only; only what a rebuild writes is not:
+    # error-model versions and the cross-validation records it caches
     volumes:
-      - ./map:/data/map
+      - ./map:/data/map:ro
+      - ./map/error_models:/data/map/error_models
+      - ./map/records:/data/map/records
+    read_only: true
+    tmpfs:
+      - /tmp
+    cap_drop: [ALL]
+    security_opt: ["no-new-privileges:true"]
     ports:
       - "8001:8000"
     depends_on:
@@ -37,8 +48,17 @@ services:
       CREDLOC_MAP_DIR: /data/map
       CREDLOC_SESSION_STORE: redis://redis:6379/0
       CREDLOC_ADMIN_TOKEN: ${CREDLOC_ADMIN_TOKEN:?set an admin token}
+    # the map (images, features, indexes) read-only; only what a rebuild writes is not:
+    # error-model versions and the cross-validation records it caches
     volumes:
-      - ./map:/data/map
+      - ./map:/data/map:ro
+      - ./map/error_models:/data/map/error_models
+      - ./map/records:/data/map/records
+    read_only: true
+    tmpfs:
+      - /tmp
+    cap_drop: [ALL]
+    security_opt: ["no-new-privileges:true"]
     ports:
       - "8002:8000"
     depends_on:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import re
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -12,6 +13,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.api.responses import ErrorOut
+from app.config import REPO_ROOT
 from app.domain import errors as de
 from app.domain.filters.config import FilterStateError
 from app.storage.bundle import BundleError
@@ -53,8 +56,50 @@ class ApiError(Exception):
         self.status, self.code, self.message, self.detail = status, code, message, detail
 
 
+ERROR_STATUSES = {
+    400: "the body cannot be parsed (malformed multipart or JSON)",
+    401: "no bearer token",
+    403: "wrong token, or the admin API is disabled",
+    404: "no such session, job, version or diagram",
+    409: "conflict: a stale timestamp, a rebuild already running, a newer record format",
+    413: "the body is over the upload limit",
+    415: "the body or the image part has a content type not accepted",
+    422: "invalid input: parameters, body fields, image, idempotency key",
+    429: "rate limited: wait for Retry-After seconds",
+    503: "not ready: map or error models not loaded, or the session store unavailable",
+}
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` for a route: each status with the error body's model."""
+    return {s: {"model": ErrorOut, "description": ERROR_STATUSES[s]} for s in statuses}
+
+
+# server directories named in no error body (the map's, the install's): a message that
+# quotes a path (a bundle or model file problem) says <map>/... instead
+_REDACTED: dict[str, str] = {}
+
+
+def redact_paths_under(root: Path, name: str) -> None:
+    for form in {str(root), str(root.resolve())}:
+        if len(form) > 1:
+            _REDACTED[form] = name
+
+
+def _redact(value: Any) -> Any:
+    if isinstance(value, str):
+        for root in sorted(_REDACTED, key=len, reverse=True):
+            value = value.replace(root, _REDACTED[root])
+        return value
+    if isinstance(value, dict):
+        return {k: _redact(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_redact(v) for v in value]
+    return value
+
+
 def error_body(code: str, message: str, detail: Any = None) -> dict[str, Any]:
-    return {"error": {"code": code, "message": message, "detail": detail}}
+    return {"error": {"code": code, "message": _redact(message), "detail": _redact(detail)}}
 
 
 def _status_for(exc: Exception) -> int:
@@ -65,18 +110,25 @@ def _status_for(exc: Exception) -> int:
 
 
 def install_error_handlers(app: FastAPI) -> None:
+    redact_paths_under(app.state.settings.map_dir, "<map>")
+    redact_paths_under(REPO_ROOT, "<install>")
+
     @app.exception_handler(ApiError)
     async def _api(_: Request, exc: ApiError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
         return JSONResponse(error_body(exc.code, exc.message, exc.detail), exc.status, headers)
 
     @app.exception_handler(de.CredlocError)
-    async def _domain(_: Request, exc: de.CredlocError) -> JSONResponse:
+    async def _domain(request: Request, exc: de.CredlocError) -> JSONResponse:
+        if isinstance(exc, SessionStoreUnavailable):
+            request.app.state.metrics.observe_store_error(exc)
         return JSONResponse(error_body(exc.code, exc.message, exc.detail), _status_for(exc))
 
     @app.exception_handler(BundleError)
     async def _bundle(_: Request, exc: BundleError) -> JSONResponse:
-        return JSONResponse(error_body("map_unavailable", str(exc)), 503)
+        log.error("map bundle unreadable while serving: %s", exc)  # the path is for the log
+        return JSONResponse(error_body("map_unavailable", "the map bundle cannot be read; see the server log",
+                                       {"kind": type(exc).__name__}), 503)  # fmt: skip
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -107,7 +159,8 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return JSONResponse(error_body(code, str(exc.detail)), exc.status_code)
+        # keep the exception's headers: a 405 says which methods the path takes (Allow)
+        return JSONResponse(error_body(code, str(exc.detail)), exc.status_code, exc.headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(_: Request, exc: Exception) -> JSONResponse:

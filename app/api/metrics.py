@@ -18,6 +18,7 @@ _NKPM_BUCKETS = (5, 10, 15, 20, 30, 50, 75, 100, 150, 200, 300, 400, 600, 800, 1
 class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        self._probes_seen = 0
         r = self.registry
         self.requests = Counter(
             "credloc_requests_total", "HTTP requests", ["route", "method", "status"], registry=r
@@ -54,11 +55,29 @@ class Metrics:
             "WebSocket frames refused because the queue was full",
             registry=r,
         )
+        self.ws_frames = Counter(
+            "credloc_ws_frames_total",
+            "WebSocket frames answered, by reply type (posterior, error, overflow)",
+            ["reply"],
+            registry=r,
+        )
+        self.store_errors = Counter(
+            "credloc_session_store_errors_total",
+            "session-store failures answered 503 (outcome not_applied / unknown) or met by a "
+            "readiness or session-count probe (probe)",
+            ["outcome"],
+            registry=r,
+        )
         self.idempotent_replays = Counter(
             "credloc_idempotent_replays_total",
             "session updates re-sent with an applied Idempotency-Key, answered from the store",
             registry=r,
         )
+
+    def observe_store_error(self, exc: Exception) -> None:
+        detail = getattr(exc, "detail", None)
+        outcome = detail.get("outcome", "not_applied") if isinstance(detail, dict) else "probe"
+        self.store_errors.labels(outcome).inc()
 
     def observe_stages(self, timings_ms: Mapping[str, float]) -> None:
         for stage, ms in timings_ms.items():
@@ -76,9 +95,12 @@ class Metrics:
         winner = located.result.winner
         self.observe_localization(located.result.status, winner.n_kpm if winner else None)
 
-    def render(self, live_sessions: int | None) -> Response:
+    def render(self, live_sessions: int | None, probe_failures: int = 0) -> Response:
         if live_sessions is not None:
             self.sessions.set(live_sessions)
+        if probe_failures > self._probes_seen:  # the session service counts them
+            self.store_errors.labels("probe").inc(probe_failures - self._probes_seen)
+            self._probes_seen = probe_failures
         return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
 
 

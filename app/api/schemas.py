@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
 
 CONFIDENCE_DEFAULT = (0.68, 0.95, 0.997)
 
@@ -33,9 +41,21 @@ def seconds(t: float) -> float:
     return t
 
 
+TIMESTAMP_BOUNDS = {"minimum": -MAX_TIMESTAMP_S, "maximum": MAX_TIMESTAMP_S}
 Timestamp = Annotated[
-    float, Field(allow_inf_nan=False, description="seconds"), AfterValidator(seconds)
+    float,
+    Field(allow_inf_nan=False, description="seconds", json_schema_extra=TIMESTAMP_BOUNDS),
+    AfterValidator(seconds),
 ]
+# checked by _check_cov (its messages say what is wrong); the schema states the shape
+Covariance = Annotated[
+    list[list[float]],
+    WithJsonSchema({
+        "type": "array", "minItems": 2, "maxItems": 2,
+        "items": {"type": "array", "minItems": 2, "maxItems": 2, "items": {"type": "number"}},
+        "description": "2x2, symmetric, positive definite (m^2), entries at most 1e14",
+    }),
+]  # fmt: skip
 
 
 def _check_cov(c: list[list[float]]) -> list[list[float]]:
@@ -46,7 +66,9 @@ def _check_cov(c: list[list[float]]) -> list[list[float]]:
         raise ValueError("covariance must be a finite 2x2 matrix")
     if np.abs(a).max() > MAX_VARIANCE_M2:
         raise ValueError(f"covariance entries must be at most {MAX_VARIANCE_M2:g} m^2 in size")
-    if not np.allclose(a, a.T, atol=1e-9 * max(1.0, float(np.abs(a).max()))):
+    # np.allclose(a, a.T, atol=...) written out (finite values; isclose's generality is slow)
+    atol = 1e-9 * max(1.0, float(np.abs(a).max()))
+    if (np.abs(a - a.T) > atol + 1e-5 * np.abs(a.T)).any():
         raise ValueError("covariance must be symmetric")
     if np.linalg.eigvalsh(a).min() <= 0:
         raise ValueError("covariance must be positive definite")
@@ -54,18 +76,18 @@ def _check_cov(c: list[list[float]]) -> list[list[float]]:
 
 
 class XY(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     x: Coordinate
     y: Coordinate
 
 
 class MixtureComponent(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     weight: float = Field(gt=0.0, le=1.0, allow_inf_nan=False)
     mean: list[Coordinate] = Field(
         min_length=2, max_length=2, description="error mean (m), map frame"
     )
-    covariance: list[list[float]]
+    covariance: Covariance
     wrong_place: bool = Field(
         False,
         description="the map's wrong-place floor (as /v1/localize marks it): fused, but left "
@@ -76,7 +98,7 @@ class MixtureComponent(BaseModel):
 
 
 class OdometryIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     speed: float | None = Field(
         None, ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False, description="m/s"
     )
@@ -88,7 +110,7 @@ class OdometryIn(BaseModel):
 
 
 class SessionOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     preset: Literal["car", "pedestrian"] = "car"
     chi2_level: float | None = Field(None, gt=0.0, lt=1.0, allow_inf_nan=False)
     reject_outliers: bool | None = Field(None, strict=True)  # true or false, not "yes" or 1
@@ -109,6 +131,7 @@ class SessionOptions(BaseModel):
 class SessionCreate(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [{"vehicle_id": "car-17", "filter": "gsf", "options": {"preset": "car"}}]
         },
@@ -129,6 +152,7 @@ class FixIn(BaseModel):
 
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [
                 {
@@ -137,13 +161,18 @@ class FixIn(BaseModel):
                     "covariance": [[1.2, 0.1], [0.1, 0.4]],
                     "heading": 1.57,
                 }
-            ]
+            ],
+            # a fix needs a covariance or a mixture (the model validator says so too)
+            "anyOf": [
+                {"required": ["covariance"], "properties": {"covariance": {"type": "array"}}},
+                {"required": ["gmm"], "properties": {"gmm": {"type": "array"}}},
+            ],
         },
     )
     timestamp: Timestamp
     position: XY
-    covariance: list[list[float]] | None = None
-    gmm: list[MixtureComponent] | None = Field(None, max_length=16)
+    covariance: Covariance | None = None
+    gmm: list[MixtureComponent] | None = Field(None, min_length=1, max_length=16)
     heading: float | None = Field(
         None, allow_inf_nan=False, description="rad, used to start the filter"
     )
@@ -171,71 +200,3 @@ class FixIn(BaseModel):
                 "alone is not a fix's error"
             )
         return self
-
-
-class SessionOut(BaseModel):
-    id: str
-    vehicle_id: str
-    filter: str
-    options: dict[str, Any]
-    created_at: float
-    updated_at: float
-    revision: int
-    n_frames: int
-    last_timestamp: float | None
-    last: dict[str, Any] | None = None
-
-
-# -- session history ------------------------------------------------------------------
-
-
-class StateMean(BaseModel):
-    """The filter state's mean: map-frame position (m), heading (rad), speed (m/s), yaw
-    rate (rad/s)."""
-
-    x: float
-    y: float
-    heading: float
-    speed: float
-    yaw_rate: float
-
-
-class PositionOut(BaseModel):
-    x: float
-    y: float
-
-
-class HistoryPosterior(BaseModel):
-    mean: StateMean
-    covariance: list[list[float]] = Field(description="5x5 over (x, y, heading, speed, yaw_rate)")
-
-
-class HistoryEntry(BaseModel):
-    """One committed update of a session."""
-
-    revision: int = Field(description="the session revision this update made")
-    committed_at: float = Field(description="server time of the commit (Unix s)")
-    idempotency_key: str | None = Field(description="the client's key, if it sent one")
-    kind: Literal["fix", "frame"] = Field(description="/fixes, or an image (/frames, stream)")
-    timestamp: float = Field(description="the update's own time (s)")
-    status: Literal[
-        "started", "restarted", "fused", "fused_failing_gate", "rejected", "predicted", "waiting"
-    ] = Field(
-        description="started: the filter (re)started from this fix; restarted: a restart "
-        "after a run of gate failures; fused / fused_failing_gate: the fix was fused and "
-        "passed / failed the NIS gate; rejected: it failed the gate and was left out; "
-        "predicted: a frame without a fix moved the belief to its time; waiting: a frame "
-        "without a fix before the first fix"
-    )
-    accepted: bool = Field(description="the fix went into the belief")
-    nis: float | None = Field(description="normalised innovation squared (null: no update)")
-    fix_position: PositionOut | None = Field(description="the fix (null: a frame without one)")
-    posterior: HistoryPosterior | None
-
-
-class HistoryOut(BaseModel):
-    session_id: str
-    revision: int = Field(description="the session's current revision")
-    capacity: int = Field(description="entries kept per session (CREDLOC_SESSIONS__HISTORY_LENGTH)")
-    entries: list[HistoryEntry] = Field(description="in revision order, oldest first")
-    more: bool = Field(description="entries after the last one returned were left out (limit)")

@@ -20,6 +20,10 @@ if TYPE_CHECKING:
 # fails like a tiny image); these leave a margin and refuse nothing a camera produces
 MIN_IMAGE_SIDE = 16
 MAX_IMAGE_ASPECT = 50.0
+IMAGE_RULE = (
+    f"at least {MIN_IMAGE_SIDE} px per side with the long side at most "
+    f"{MAX_IMAGE_ASPECT:g} times the short one (422 image_too_small)"
+)
 
 
 class BodyLimitMiddleware:

@@ -26,7 +26,9 @@ def _as_float(a: Any, name: str) -> FloatArray:
 def _check_cov(cov: FloatArray, n: int, name: str = "cov") -> None:
     if cov.shape != (n, n):
         raise ValueError(f"{name} must be ({n}, {n}), got {cov.shape}")
-    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-9):
+    # np.allclose(cov, cov.T, rtol=1e-6, atol=1e-9) written out: the same test on finite
+    # values without isclose's generality, which cost ~0.5 ms per session update
+    if (np.abs(cov - cov.T) > 1e-9 + 1e-6 * np.abs(cov.T)).any():
         raise ValueError(f"{name} must be symmetric")
 
 

@@ -90,6 +90,7 @@ class SessionService:
         self.store = store
         self.defaults = defaults or SessionDefaults()
         self._filters: dict[str, SigmaPointFilter | GaussianSumFilter] = {}
+        self.probe_failures = 0  # pings and counts the store did not answer (for /metrics)
 
     def _filter(self, config: SpfConfig | GsfConfig) -> SigmaPointFilter | GaussianSumFilter:
         # filters are stateless apart from their config: share one per config
@@ -128,11 +129,14 @@ class SessionService:
         try:
             return self.store.count()
         except SessionStoreUnavailable:
+            self.probe_failures += 1
             return None
 
     def ping(self) -> bool:
         """The store answers (Redis reachable; always True in memory)."""
-        return self.store.ping()
+        ok = self.store.ping()
+        self.probe_failures += not ok
+        return ok
 
     def history(self, session_id: str, after: int = 0, limit: int | None = None) -> History:
         """The session's update history (revision order), entries after ``after``."""

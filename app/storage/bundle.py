@@ -34,6 +34,7 @@ from numpy.typing import DTypeLike
 from app.storage.atomic import atomic_write_json
 from app.storage.feature_writer import FeatureStoreWriter
 from app.storage.features import LAYOUT_FILE, FeatureStore
+from app.storage.names import checked_name
 from app.storage.tables import TraversalTable
 
 BUNDLE_FORMAT = "credloc-map-bundle"
@@ -226,7 +227,7 @@ class MapBundle:
 
     # -- paths ----------------------------------------------------------------------
     def traversal_dir(self, name: str) -> Path:
-        return self.root / "traversals" / name
+        return self.root / "traversals" / checked_name(name, "traversal")
 
     def image_path(self, traversal: str, index: int) -> Path:
         return self.traversal_dir(traversal) / "images" / str(self.table(traversal).file[index])

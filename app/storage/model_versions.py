@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from app.storage.atomic import atomic_write_json, atomic_write_text
+from app.storage.names import UnsafeName, checked_name
 
 CURRENT = "CURRENT"
 STAGING_PREFIX = ".staging-"
@@ -82,7 +83,10 @@ class ErrorModelStore:
         return path.stat().st_mtime if path.is_file() else None
 
     def path(self, version: str) -> Path:
-        p = self.root / version
+        try:
+            p = self.root / checked_name(version, "error-model version")
+        except UnsafeName as exc:
+            raise ErrorModelStoreError(str(exc)) from exc
         if not (p / "meta.json").is_file():  # a PENDING version is readable: validation reads it
             raise ErrorModelStoreError(f"{p}: no such error-model version (have {self.versions()})")
         return p
@@ -100,7 +104,7 @@ class ErrorModelStore:
     def stage(self, version: str | None = None) -> tuple[str, Path]:
         """A fresh staging folder for a new version."""
         self.root.mkdir(parents=True, exist_ok=True)
-        version = version or new_version_name()
+        version = checked_name(version or new_version_name(), "error-model version")
         staging = self.root / f"{STAGING_PREFIX}{version}"
         staging.mkdir()
         return version, staging

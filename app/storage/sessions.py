@@ -165,8 +165,9 @@ class MemorySessionStore:
                     self._history[session_id].append(entry)
                 if idem is not None:
                     keys = self._keys[session_id]
-                    for k in [k for k, (exp, _) in keys.items() if exp <= now]:
-                        del keys[k]
+                    # insertion order is expiry order (one window): drop from the front
+                    while keys and next(iter(keys.values()))[0] <= now:
+                        del keys[next(iter(keys))]
                     keys[idem.key] = (
                         now + self.idempotency_window_s,
                         stored_reply(new, change, idem),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -302,14 +304,14 @@ _I = [[1.0, 0.0], [0.0, 1.0]]
     "payload, where",
     [
         ({**_fix(11.0, 0.0), "covariance": None,
-          "gmm": [{"weight": 1.0, "mean": ["nan", 0.0], "covariance": _I}]}, "finite"),
+          "gmm": [{"weight": 1.0, "mean": [math.nan, 0.0], "covariance": _I}]}, "finite"),
         ({**_fix(11.0, 0.0), "covariance": None,
           "gmm": [{"weight": 1.0, "mean": [1e308, 0.0], "covariance": _I}]}, "mean"),
         ({**_fix(11.0, 0.0), "position": {"x": 1e308, "y": 0.0}}, "position"),
         (_fix(11.0, 0.0, covariance=[[1e308, 0.0], [0.0, 1e308]]), "covariance"),
         (_fix(11.0, 0.0, odometry={"speed": 1e308}), "speed"),
         (_fix(11.0, 0.0, odometry={"yaw_rate": 1e308}), "yaw_rate"),
-        (_fix(11.0, 0.0, odometry={"speed": 1.0, "speed_std": "inf"}), "finite"),
+        (_fix(11.0, 0.0, odometry={"speed": 1.0, "speed_std": math.inf}), "finite"),
         (_fix(1.7e12, 0.0), "milliseconds"),  # a client sending ms is told so
         ({**_fix(11.0, 0.0), "covariance": None,
           "gmm": [{"weight": 1.0, "mean": [0.0, 0.0], "covariance": _I, "wrong_place": True}]},
@@ -331,7 +333,9 @@ def test_an_absurd_fix_is_422_and_the_session_keeps_working(
     sid = client.post("/v1/sessions", json={"vehicle_id": "v", "filter": filter_kind}).json()["id"]
     assert client.post(f"/v1/sessions/{sid}/fixes", json=_fix(10.0, 0.0)).status_code == 200
     before = client.get(f"/v1/sessions/{sid}").json()
-    r = client.post(f"/v1/sessions/{sid}/fixes", json=payload)
+    # json.dumps writes NaN / Infinity tokens, which the JSON body parser reads as floats
+    r = client.post(f"/v1/sessions/{sid}/fixes", content=json.dumps(payload),
+                    headers={"content-type": "application/json"})  # fmt: skip
     assert r.status_code == 422, r.text
     err = r.json()["error"]
     assert err["code"] == "invalid_parameters" and where in str(err["detail"])
@@ -353,7 +357,9 @@ def test_a_json_body_sent_as_another_type_is_415(client: TestClient, path: str) 
 
 def test_a_non_finite_session_option_is_named_as_such(client: TestClient) -> None:
     # was "Input should be less than 1" for a NaN chi2_level
-    r = client.post("/v1/sessions", json={"vehicle_id": "v", "options": {"chi2_level": "nan"}})
+    # a NaN token (json.dumps writes it; the string "nan" is refused as not a number)
+    body = json.dumps({"vehicle_id": "v", "options": {"chi2_level": math.nan}})
+    r = client.post("/v1/sessions", content=body, headers={"content-type": "application/json"})
     assert r.status_code == 422
     detail = r.json()["error"]["detail"]
     assert detail[0]["loc"] == ["body", "options", "chi2_level"] and "finite" in detail[0]["msg"]

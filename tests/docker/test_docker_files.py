@@ -51,6 +51,11 @@ def test_compose_has_two_replicas_redis_and_the_map_volume() -> None:
     for s in replicas:
         env = s["environment"]
         assert env["CREDLOC_SESSION_STORE"].startswith("redis://redis:")
-        assert any(v.endswith(":/data/map") for v in s["volumes"])
+        # images and features read-only; error-model versions (and the records a rebuild
+        # caches) writable
+        assert "./map:/data/map:ro" in s["volumes"]
+        assert "./map/error_models:/data/map/error_models" in s["volumes"]
+        assert "./map/records:/data/map/records" in s["volumes"]
+        assert s["read_only"] is True and s["cap_drop"] == ["ALL"]
         assert env["CREDLOC_MAP_DIR"] == "/data/map"
         assert s["depends_on"]["redis"]["condition"] == "service_healthy"

@@ -10,13 +10,22 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.auth import AdminDep
 from app.api.deps import RuntimeDep
-from app.api.errors import ApiError
+from app.api.errors import ApiError, error_responses
+from app.api.responses import JobOut, RebuildStarted, VersionsOut
 from app.services.rebuild import JobBusy
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"])
 
 
-@router.post("/error-models/rebuild", status_code=status.HTTP_202_ACCEPTED)
+AUTH = (401, 403)
+
+
+@router.post(
+    "/error-models/rebuild",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=RebuildStarted,
+    responses=error_responses(*AUTH, 409, 503),
+)
 async def rebuild(request: Request, _: AdminDep, runtime: RuntimeDep) -> Any:
     """Start an error-model rebuild (cross-validation + fit) outside the request path."""
     if runtime.store.is_locked():  # a rebuild started on another replica of this map
@@ -38,8 +47,8 @@ async def rebuild(request: Request, _: AdminDep, runtime: RuntimeDep) -> Any:
     return {"job_id": job.id, "state": job.state, "status_url": f"/v1/admin/jobs/{job.id}"}
 
 
-@router.get("/jobs/{job_id}")
-async def get_job(job_id: str, request: Request, _: AdminDep) -> dict[str, Any]:
+@router.get("/jobs/{job_id}", response_model=JobOut, responses=error_responses(*AUTH, 404))
+async def get_job(job_id: str, request: Request, _: AdminDep) -> Any:
     """A rebuild job's state and progress."""
     job = request.app.state.rebuilds.get(job_id)
     if job is None:
@@ -47,8 +56,8 @@ async def get_job(job_id: str, request: Request, _: AdminDep) -> dict[str, Any]:
     return job.to_dict()
 
 
-@router.get("/error-models")
-async def list_versions(_: AdminDep, runtime: RuntimeDep) -> dict[str, Any]:
+@router.get("/error-models", response_model=VersionsOut, responses=error_responses(*AUTH, 503))
+async def list_versions(_: AdminDep, runtime: RuntimeDep) -> Any:
     """Error-model versions with their calibration summary; which one is served."""
     return await run_in_threadpool(_versions, runtime)
 
@@ -72,7 +81,14 @@ def _versions(runtime: Any) -> dict[str, Any]:
     return {"current": store.current(), "served": served, "versions": out}
 
 
-@router.get("/error-models/{version}/reliability.png", response_class=FileResponse)
+@router.get(
+    "/error-models/{version}/reliability.png",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "the PNG"},
+        **error_responses(*AUTH, 404, 503),
+    },
+)
 async def reliability_png(version: str, _: AdminDep, runtime: RuntimeDep) -> FileResponse:
     """The version's leave-one-out reliability diagram."""
     if version not in runtime.store.versions():

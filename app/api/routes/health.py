@@ -9,17 +9,23 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep
+from app.api.errors import error_responses
+from app.api.responses import HealthOut, MapOut, ReadyOut
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz")
-async def healthz() -> dict[str, str]:
+@router.get("/healthz", response_model=HealthOut)
+async def healthz() -> HealthOut:
     """Liveness: the process is up."""
-    return {"status": "ok"}
+    return HealthOut(status="ok")
 
 
-@router.get("/readyz")
+@router.get(
+    "/readyz",
+    response_model=ReadyOut,
+    responses={503: {"model": ReadyOut, "description": "not ready (this body, not an error)"}},
+)
 async def readyz(request: Request) -> Any:
     """Readiness: the map and its error models are loaded and the session store answers."""
     runtime = getattr(request.app.state, "runtime", None)
@@ -38,8 +44,8 @@ async def readyz(request: Request) -> Any:
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@router.get("/v1/map")
-async def map_info(runtime: RuntimeDep) -> dict[str, Any]:
+@router.get("/v1/map", response_model=MapOut, responses=error_responses(503))
+async def map_info(runtime: RuntimeDep) -> Any:
     """The served map: traversals, conditions, feature preset, origin."""
     return runtime.map_info()
 
@@ -49,4 +55,5 @@ async def metrics(request: Request) -> Response:
     """Prometheus metrics."""
     sessions = getattr(request.app.state, "sessions", None)
     live = await run_in_threadpool(sessions.count) if sessions is not None else None
-    return request.app.state.metrics.render(live)
+    probes = sessions.probe_failures if sessions is not None else 0
+    return request.app.state.metrics.render(live, probes)

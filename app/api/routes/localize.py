@@ -8,7 +8,15 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SettingsDep
-from app.api.uploads import locate_checked, parse_levels, read_image, require_multipart
+from app.api.errors import error_responses
+from app.api.responses import LocalizeOut
+from app.api.uploads import (
+    IMAGE_RULE,
+    locate_checked,
+    parse_levels,
+    read_image,
+    require_multipart,
+)
 from app.domain.geo import enu_to_geodetic
 from app.services.fixes import DEFAULT_LEVELS, located_to_dict
 
@@ -28,13 +36,19 @@ EXAMPLE = {
 
 
 @router.post(
-    "/v1/localize", responses={200: {"content": {"application/json": {"example": EXAMPLE}}}}
-)
+    "/v1/localize",
+    response_model=LocalizeOut,
+    response_model_exclude_unset=True,
+    responses={200: {"content": {"application/json": {"example": EXAMPLE}}},
+               **error_responses(503)},
+)  # fmt: skip
 async def localize(
     request: Request,
     runtime: RuntimeDep,
     settings: SettingsDep,
-    image: Annotated[UploadFile, File(description="the camera image (JPEG, PNG, ...)")],
+    image: Annotated[
+        UploadFile, File(description=f"the camera image (JPEG, PNG, ...), {IMAGE_RULE}")
+    ],
     levels: Annotated[
         str | None, Form(description="confidence levels, e.g. 0.68,0.95,0.997")
     ] = None,
@@ -47,7 +61,7 @@ async def localize(
         float | None,
         Form(allow_inf_nan=False, description="heading hint (rad): ignore map images facing away"),
     ] = None,
-) -> dict[str, Any]:
+) -> Any:
     """Localize one image: position, matched image, n_kpm and its bin, covariance, bounds, mixture."""
     require_multipart(request.headers.get("content-type"))
     data = await read_image(image, settings.limits.content_types)

@@ -12,24 +12,25 @@ from pydantic import AfterValidator
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SessionsDep, SettingsDep
+from app.api.errors import error_responses
 from app.api.idempotency import (
     REPLAYED_HEADER,
     IdempotencyKeyHeader,
     fix_idempotency,
     frame_idempotency,
 )
+from app.api.responses import HistoryOut, SessionOut, UpdateOut
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
     MAX_SPEED,
     MAX_YAW_RATE,
+    TIMESTAMP_BOUNDS,
     FixIn,
-    HistoryOut,
     OdometryIn,
     SessionCreate,
-    SessionOut,
     seconds,
 )
-from app.api.uploads import locate_checked, read_image, require_multipart
+from app.api.uploads import IMAGE_RULE, locate_checked, read_image, require_multipart
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
 from app.storage.sessions import Committed, Idempotency, SessionRecord
@@ -37,12 +38,13 @@ from app.storage.sessions import Committed, Idempotency, SessionRecord
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 
 
-def session_out(record: SessionRecord) -> SessionOut:
-    return SessionOut(
-        id=record.id, vehicle_id=record.vehicle_id, filter=record.filter, options=record.options,
-        created_at=record.created_at, updated_at=record.updated_at, revision=record.revision,
-        n_frames=record.n_frames, last_timestamp=record.last_timestamp, last=record.last,
-    )  # fmt: skip
+def session_out(record: SessionRecord) -> dict[str, Any]:
+    return {
+        "id": record.id, "vehicle_id": record.vehicle_id, "filter": record.filter,
+        "options": record.options, "created_at": record.created_at,
+        "updated_at": record.updated_at, "revision": record.revision,
+        "n_frames": record.n_frames, "last_timestamp": record.last_timestamp, "last": record.last,
+    }  # fmt: skip
 
 
 def odometry_of(odo: OdometryIn | None, timestamp: float) -> Odometry | None:
@@ -81,27 +83,45 @@ def measurement_of(fix: FixIn) -> Measurement:
     )
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionOut)
-async def create_session(body: SessionCreate, sessions: SessionsDep) -> SessionOut:
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=SessionOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(503),
+)
+async def create_session(body: SessionCreate, sessions: SessionsDep) -> Any:
     """Open a filter session for one vehicle."""
     opts = body.options.model_dump(exclude_none=True)
     return session_out(await run_in_threadpool(sessions.create, body.vehicle_id, body.filter, opts))
 
 
-@router.get("/{session_id}", response_model=SessionOut)
-async def get_session(session_id: str, sessions: SessionsDep) -> SessionOut:
+@router.get(
+    "/{session_id}",
+    response_model=SessionOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(404, 409, 503),
+)
+async def get_session(session_id: str, sessions: SessionsDep) -> Any:
     """A session's configuration and its latest posterior."""
     return session_out(await run_in_threadpool(sessions.get, session_id))
 
 
-@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete(
+    "/{session_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    response_class=Response,
+    responses=error_responses(404, 503),
+)
 async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
     """Close a session."""
     await run_in_threadpool(sessions.delete, session_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.get("/{session_id}/history", response_model=HistoryOut)
+@router.get(
+    "/{session_id}/history", response_model=HistoryOut, responses=error_responses(404, 409, 503)
+)
 async def get_history(
     session_id: str,
     sessions: SessionsDep,
@@ -122,7 +142,12 @@ def reply_of(done: Committed, request: Request, response: Response | None) -> di
     return {"session_id": done.session_id, "revision": done.revision, **done.reply}
 
 
-@router.post("/{session_id}/fixes")
+@router.post(
+    "/{session_id}/fixes",
+    response_model=UpdateOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(404, 409, 503),
+)
 async def post_fix(
     session_id: str,
     fix: FixIn,
@@ -130,7 +155,7 @@ async def post_fix(
     request: Request,
     response: Response,
     idempotency_key: IdempotencyKeyHeader = None,
-) -> dict[str, Any]:
+) -> Any:
     """Fuse a fix computed elsewhere (position + covariance and/or mixture)."""
     m = measurement_of(fix)
     odo = odometry_of(fix.odometry, fix.timestamp)
@@ -193,7 +218,12 @@ def process_frame(
     return done, located
 
 
-@router.post("/{session_id}/frames")
+@router.post(
+    "/{session_id}/frames",
+    response_model=UpdateOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(404, 409, 503),
+)
 async def post_frame(
     session_id: str,
     request: Request,
@@ -201,9 +231,13 @@ async def post_frame(
     sessions: SessionsDep,
     runtime: RuntimeDep,
     settings: SettingsDep,
-    image: Annotated[UploadFile, File(description="the camera frame")],
+    image: Annotated[UploadFile, File(description=f"the camera frame, {IMAGE_RULE}")],
     timestamp: Annotated[
-        float, Form(allow_inf_nan=False, description="capture time (s)"), AfterValidator(seconds)
+        float,
+        Form(
+            allow_inf_nan=False, description="capture time (s)", json_schema_extra=TIMESTAMP_BOUNDS
+        ),
+        AfterValidator(seconds),
     ],
     speed: Annotated[float | None, Form(ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False)] = None,
     speed_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.5,
@@ -212,7 +246,7 @@ async def post_frame(
     ] = None,
     yaw_rate_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.05,
     idempotency_key: IdempotencyKeyHeader = None,
-) -> dict[str, Any]:
+) -> Any:
     """Localize a frame and fuse it into the session's filter; returns fix and posterior."""
     require_multipart(request.headers.get("content-type"))
     data = await read_image(image, settings.limits.content_types)

@@ -21,17 +21,24 @@ import logging
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import ApiError, error_body
 from app.api.idempotency import KeyText, frame_idempotency
+from app.api.ratelimit import limited_body
 from app.api.routes.sessions import odometry_of, process_frame
 from app.api.schemas import OdometryIn, Timestamp
 from app.domain.errors import CredlocError
+from app.storage.sessions import SessionStoreUnavailable
 
 router = APIRouter()
 log = logging.getLogger("credloc.stream")
+
+
+class FrameError(ValueError):
+    """A message that breaks the stream's protocol (its text is the client's to read; any
+    other error is answered ``internal_error`` and logged, never quoted)."""
 
 
 def _error_reply(seq: int, exc: Exception) -> dict[str, Any]:
@@ -45,7 +52,7 @@ def _error_reply(seq: int, exc: Exception) -> dict[str, Any]:
         what = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors)
         return {"type": "error", "seq": seq,
                 **error_body("invalid_frame", f"bad frame header: {what}", detail)}  # fmt: skip
-    if isinstance(exc, ValueError | KeyError):
+    if isinstance(exc, FrameError):
         return {"type": "error", "seq": seq, **error_body("invalid_frame", str(exc))}
     log.exception("frame %d failed", seq)
     return {
@@ -58,18 +65,27 @@ def _error_reply(seq: int, exc: Exception) -> dict[str, Any]:
 class FrameHeader(BaseModel):
     """A frame's text message; the same bounds as ``/frames`` and ``/fixes``."""
 
+    model_config = ConfigDict(strict=True)
+
     timestamp: Timestamp
     odometry: OdometryIn | None = None
     idempotency_key: KeyText | None = None
 
 
-def _header(text: str) -> FrameHeader:
+def _limited(limiter: Any, wait: float) -> ApiError:
+    err = limited_body(limiter.limit, wait)["error"]
+    return ApiError(429, "rate_limited", err["message"], err["detail"])
+
+
+def _header(text: str, max_bytes: int) -> FrameHeader:
+    if len(text) > max_bytes or len(text.encode()) > max_bytes:
+        raise FrameError(f"the frame header is over {max_bytes} bytes")
     try:
         head = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"the frame header is not JSON ({exc})") from exc
+        raise FrameError(f"the frame header is not JSON ({exc})") from exc
     if not isinstance(head, dict) or "timestamp" not in head:
-        raise ValueError("a frame header is a JSON object with a 'timestamp'")
+        raise FrameError("a frame header is a JSON object with a 'timestamp'")
     return FrameHeader.model_validate(head)  # ValidationError (a ValueError) names the field
 
 
@@ -77,10 +93,19 @@ def _header(text: str) -> FrameHeader:
 async def stream(websocket: WebSocket, session_id: str) -> None:
     app = websocket.app
     sessions, runtime = app.state.sessions, app.state.runtime
+    limits, limiter = app.state.settings.limits, app.state.rate_limiter
+    client = limiter.client_of(websocket.client.host if websocket.client else None,
+                               websocket.scope.get("headers", []))  # fmt: skip
     await websocket.accept()
+    if limiter.enabled and (wait := limiter.take(client)) > 0:
+        await websocket.send_json(_error_reply(0, _limited(limiter, wait)))
+        await websocket.close(code=1013)  # try again later
+        return
     try:
         await run_in_threadpool(sessions.get, session_id)
     except CredlocError as exc:
+        if isinstance(exc, SessionStoreUnavailable):
+            app.state.metrics.observe_store_error(exc)
         await websocket.send_json(_error_reply(0, exc))
         await websocket.close(code=4404)
         return
@@ -89,6 +114,8 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
     send_lock = asyncio.Lock()
 
     async def send(msg: dict[str, Any]) -> None:
+        if msg.get("seq"):  # a frame's reply (seq 0 is the connection's own error)
+            app.state.metrics.ws_frames.labels(msg["type"]).inc()
         async with send_lock:
             await websocket.send_json(msg)
 
@@ -101,6 +128,8 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
             try:
                 await send(await frame_reply(seq, head, data))
             except Exception as exc:  # one bad frame must not end the stream
+                if isinstance(exc, SessionStoreUnavailable):
+                    app.state.metrics.observe_store_error(exc)
                 await send(_error_reply(seq, exc))
 
     async def frame_reply(seq: int, head: FrameHeader, data: bytes) -> dict[str, Any]:
@@ -136,12 +165,14 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
                 break
             if msg.get("text") is not None:
                 if pending is not None:
-                    await reply_in_order(pending[0], ValueError("header without an image"))
+                    await reply_in_order(pending[0], FrameError("header without an image"))
                 seq += 1
                 pending, skip_image = None, False
                 try:
-                    pending = (seq, _header(msg["text"]))
-                except (ValueError, ValidationError) as exc:
+                    if limiter.enabled and (wait := limiter.take(client)) > 0:
+                        raise _limited(limiter, wait)
+                    pending = (seq, _header(msg["text"], limits.max_ws_text_bytes))
+                except (FrameError, ValidationError, ApiError) as exc:
                     skip_image = True
                     await reply_in_order(seq, exc)
                 continue
@@ -150,11 +181,17 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
                 continue
             if pending is None:
                 seq += 1
-                await reply_in_order(seq, ValueError("send the JSON header before each image"))
+                await reply_in_order(seq, FrameError("send the JSON header before each image"))
                 continue
             (fseq, head), pending = pending, None
+            data = msg.get("bytes") or b""
+            if len(data) > limits.max_upload_bytes:
+                await reply_in_order(fseq, ApiError(413, "payload_too_large",
+                    f"the image is over the {limits.max_upload_bytes}-byte limit",
+                    {"limit_bytes": limits.max_upload_bytes, "received": len(data)}))  # fmt: skip
+                continue
             try:
-                queue.put_nowait((fseq, head, msg.get("bytes") or b""))
+                queue.put_nowait((fseq, head, data))
             except asyncio.QueueFull:
                 app.state.metrics.ws_overflow.inc()
                 await send({"type": "overflow", "seq": fseq, "timestamp": head.timestamp,
