@@ -82,6 +82,10 @@ class SessionSettings(BaseModel):
     )
 
 
+class UiSettings(BaseModel):
+    enabled: bool = Field(True, description="serve the web console at /ui (read-only pages)")
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CREDLOC_", env_nested_delimiter="__")
 
@@ -98,6 +102,7 @@ class Settings(BaseSettings):
     cors_origins: tuple[str, ...] = Field(
         (), description="origins allowed cross-origin (CORS); none by default (CORS off)"
     )
+    ui: UiSettings = UiSettings()
 
     @property
     def is_default_map(self) -> bool:

@@ -13,7 +13,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.api.responses import ErrorOut
 from app.config import REPO_ROOT
 from app.domain import errors as de
 from app.domain.filters.config import FilterStateError
@@ -54,25 +53,6 @@ class ApiError(Exception):
     def __init__(self, status: int, code: str, message: str, detail: Any = None) -> None:
         super().__init__(message)
         self.status, self.code, self.message, self.detail = status, code, message, detail
-
-
-ERROR_STATUSES = {
-    400: "the body cannot be parsed (malformed multipart or JSON)",
-    401: "no bearer token",
-    403: "wrong token, or the admin API is disabled",
-    404: "no such session, job, version or diagram",
-    409: "conflict: a stale timestamp, a rebuild already running, a newer record format",
-    413: "the body is over the upload limit",
-    415: "the body or the image part has a content type not accepted",
-    422: "invalid input: parameters, body fields, image, idempotency key",
-    429: "rate limited: wait for Retry-After seconds",
-    503: "not ready: map or error models not loaded, or the session store unavailable",
-}
-
-
-def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """``responses=`` for a route: each status with the error body's model."""
-    return {s: {"model": ErrorOut, "description": ERROR_STATUSES[s]} for s in statuses}
 
 
 # server directories named in no error body (the map's, the install's): a message that

@@ -19,6 +19,7 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         self._probes_seen = 0
+        self.started = time.monotonic()  # for the JSON summary's uptime
         r = self.registry
         self.requests = Counter(
             "credloc_requests_total", "HTTP requests", ["route", "method", "status"], registry=r

@@ -14,8 +14,8 @@ from typing import Any
 
 from fastapi import FastAPI
 
-from app.api.errors import ERROR_STATUSES
 from app.api.ratelimit import EXEMPT
+from app.api.replies import ERROR_STATUSES
 
 ERROR_REF = {"$ref": "#/components/schemas/ErrorOut"}
 SESSION_PATH = "/v1/sessions/{session_id}"
@@ -53,6 +53,10 @@ def _declare_edge_errors(op: dict[str, Any], rate_limited: bool) -> None:
                 "description": ERROR_STATUSES[status],
                 "content": {"application/json": {"schema": ERROR_REF}},
             }
+    for status, spec in responses.items():
+        # every error is JSON (api/errors.py), also on routes that stream another type
+        if status[0] in "45" and "application/json" not in spec.get("content", {}):
+            spec["content"] = {"application/json": {"schema": ERROR_REF}}
     if "429" in responses:
         responses["429"]["headers"] = {
             "Retry-After": {"description": "seconds", "schema": {"type": "integer"}}

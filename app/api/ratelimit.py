@@ -27,6 +27,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from app.api.errors import error_body
 
 EXEMPT = ("/healthz", "/readyz", "/metrics")  # probes and scrapes are never limited
+EXEMPT_PREFIXES = ("/ui",)  # the console's static files (its API calls are counted)
 MAX_CLIENTS = 100_000  # buckets kept (least recently seen dropped first)
 
 
@@ -107,7 +108,13 @@ class RateLimitMiddleware:
         self.app, self.limiter = app, limiter
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.limiter.enabled or scope["path"] in EXEMPT:
+        path = scope["path"]
+        if (
+            scope["type"] != "http"
+            or not self.limiter.enabled
+            or path in EXEMPT
+            or path.startswith(EXEMPT_PREFIXES)
+        ):
             await self.app(scope, receive, send)
             return
         peer = scope["client"][0] if scope.get("client") else None

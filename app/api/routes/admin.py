@@ -10,8 +10,8 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.auth import AdminDep
 from app.api.deps import RuntimeDep
-from app.api.errors import ApiError, error_responses
-from app.api.responses import JobOut, RebuildStarted, VersionsOut
+from app.api.errors import ApiError
+from app.api.replies import JobOut, RebuildStarted, VersionsOut, error_responses
 from app.services.rebuild import JobBusy
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"])

@@ -9,8 +9,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep
-from app.api.errors import error_responses
-from app.api.responses import HealthOut, MapOut, ReadyOut
+from app.api.replies import HealthOut, MapInfoOut, ReadyOut, error_responses
 
 router = APIRouter(tags=["health"])
 
@@ -44,7 +43,7 @@ async def readyz(request: Request) -> Any:
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@router.get("/v1/map", response_model=MapOut, responses=error_responses(503))
+@router.get("/v1/map", response_model=MapInfoOut, responses=error_responses(503))
 async def map_info(runtime: RuntimeDep) -> Any:
     """The served map: traversals, conditions, feature preset, origin."""
     return runtime.map_info()

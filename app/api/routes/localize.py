@@ -8,8 +8,7 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SettingsDep
-from app.api.errors import error_responses
-from app.api.responses import LocalizeOut
+from app.api.replies import LocalizeOut, error_responses
 from app.api.uploads import (
     IMAGE_RULE,
     locate_checked,
@@ -18,7 +17,7 @@ from app.api.uploads import (
     require_multipart,
 )
 from app.domain.geo import enu_to_geodetic
-from app.services.fixes import DEFAULT_LEVELS, located_to_dict
+from app.services.fixes import DEFAULT_LEVELS, inliers_dict, located_to_dict
 
 router = APIRouter(tags=["localize"])
 
@@ -40,7 +39,7 @@ EXAMPLE = {
     response_model=LocalizeOut,
     response_model_exclude_unset=True,
     responses={200: {"content": {"application/json": {"example": EXAMPLE}}},
-               **error_responses(503)},
+               **error_responses(400, 413, 415, 422, 503)},
 )  # fmt: skip
 async def localize(
     request: Request,
@@ -61,6 +60,9 @@ async def localize(
         float | None,
         Form(allow_inf_nan=False, description="heading hint (rad): ignore map images facing away"),
     ] = None,
+    matches: Annotated[
+        bool, Form(description="also return the winner's inlier matches (inlier_matches)")
+    ] = False,
 ) -> Any:
     """Localize one image: position, matched image, n_kpm and its bin, covariance, bounds, mixture."""
     require_multipart(request.headers.get("content-type"))
@@ -70,7 +72,10 @@ async def localize(
     located = await run_in_threadpool(locate_checked, runtime.locate, data, lv, radius, heading)
     request.app.state.metrics.observe_located(located)
     origin = runtime.bundle.manifest.geodetic_origin
-    return shape_reply(located_to_dict(located, model), model, origin)
+    out = shape_reply(located_to_dict(located, model), model, origin)
+    if matches:
+        out["inlier_matches"] = inliers_dict(located)
+    return out
 
 
 def shape_reply(out: dict[str, Any], model: str, origin: dict[str, float] | None) -> dict[str, Any]:

@@ -12,14 +12,13 @@ from pydantic import AfterValidator
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SessionsDep, SettingsDep
-from app.api.errors import error_responses
 from app.api.idempotency import (
     REPLAYED_HEADER,
     IdempotencyKeyHeader,
     fix_idempotency,
     frame_idempotency,
 )
-from app.api.responses import HistoryOut, SessionOut, UpdateOut
+from app.api.replies import HistoryOut, SessionOut, UpdateOut, error_responses
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
     MAX_SPEED,
