@@ -1,9 +1,13 @@
-"""Typed replies of the read routes the console uses (localize, map data, error models,
-metrics summary, session feed). Every field here is in the OpenAPI schema, which the
-console's tests check its reads against.
+"""Pydantic models of what the HTTP interface answers (requests are in ``schemas.py``).
 
-The localize reply allows extra keys at its top level and in ``uncertainty``: fields
-added there by other routes' code are passed through rather than silently dropped.
+Every route declares one of these as its response model, so the OpenAPI schema says
+what each reply holds (``tests/api/test_openapi.py`` rejects a route answering an
+untyped object, and schema fuzzing checks the answers against it). Most models are
+closed (``extra="forbid"``): a field added to a reply dict but not here is a 500 in the
+tests, not a silent drop. The localize reply allows extra keys at its top level and in
+``uncertainty``: fields added there by other routes' code are passed through. Routes
+that leave a key out when it does not apply (``n_kpm_bin`` without a fix) use
+``response_model_exclude_unset``.
 """
 
 from __future__ import annotations
@@ -11,8 +15,6 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-
-from app.api.schemas import HistoryEntry
 
 
 class Closed(BaseModel):
@@ -130,7 +132,7 @@ class LocalizeOut(BaseModel):
     condition: ConditionOut
     n_kpm_bin: BinOut | None = Field(None, description="left out for a no-fix")
     uncertainty: UncertaintyOut | None
-    wgs84: LatLon | None
+    wgs84: LatLon | None = Field(None, description="null without a geodetic origin; not in /frames")
     inlier_matches: InlierMatchesOut | None = Field(
         None, description="the winner's verified matches (only when the request set matches)"
     )
@@ -293,12 +295,23 @@ class ErrorOut(BaseModel):
     error: ErrorDetail
 
 
+ERROR_STATUSES = {
+    400: "the body cannot be parsed (malformed multipart or JSON)",
+    401: "no bearer token",
+    403: "wrong token, or the admin API is disabled",
+    404: "no such session, job, version or diagram",
+    409: "conflict: a stale timestamp, a rebuild already running, a newer record format",
+    413: "the body is over the upload limit",
+    415: "the body or the image part has a content type not accepted",
+    422: "invalid input: parameters, body fields, image, idempotency key",
+    429: "rate limited: wait for Retry-After seconds",
+    503: "not ready: map or error models not loaded, or the session store unavailable",
+}
+
+
 def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """``responses=`` for a route: each status with the error body's schema."""
-    what = {401: "no bearer token", 403: "wrong token or admin API disabled",
-            404: "not found", 409: "conflict", 413: "body too large", 415: "wrong media type",
-            422: "invalid input", 503: "map or error models not loaded, or store down"}  # fmt: skip
-    return {s: {"model": ErrorOut, "description": what.get(s, "error")} for s in statuses}
+    """``responses=`` for a route: each status with the error body's model."""
+    return {s: {"model": ErrorOut, "description": ERROR_STATUSES.get(s, "error")} for s in statuses}
 
 
 # -- admin jobs ----------------------------------------------------------------------
@@ -325,6 +338,10 @@ class JobOut(BaseModel):
 
 
 # -- health and map ------------------------------------------------------------------
+class HealthOut(Closed):
+    status: Literal["ok"]
+
+
 class ReadyOut(BaseModel):
     model_config = ConfigDict(extra="allow")
     status: Literal["ready", "not_ready"]
@@ -354,6 +371,113 @@ class MapInfoOut(BaseModel):
     stages: list[str]
 
 
+# -- sessions ----------------------------------------------------------------------
+class StateMean(Closed):
+    """The filter state's mean: map-frame position (m), heading (rad), speed (m/s), yaw
+    rate (rad/s)."""
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+    yaw_rate: float
+
+
+class StateComponent(Closed):
+    weight: float
+    mean: list[float]
+    covariance: list[list[float]]
+
+
+class PosteriorOut(Closed):
+    mean: StateMean
+    covariance: list[list[float]] = Field(description="5x5 over (x, y, heading, speed, yaw_rate)")
+    position_covariance: list[list[float]]
+    components: list[StateComponent] | None = Field(description="GSF mixture; null for spf")
+    credible_area_m2: dict[str, float]
+
+
+class UpdateInfo(Closed):
+    nis: float = Field(description="normalised innovation squared")
+    chi2_threshold: float
+    passed: bool = Field(description="the NIS passed the gate")
+    rejected: bool = Field(description="failed the gate and left out (reject_outliers)")
+    failed_in_a_row: int
+    innovation: list[float]
+
+
+class ClientFixOut(Closed):
+    kind: Literal["client"]
+    position: XYOut
+
+
+class SessionUpdate(Closed):
+    """An update's outcome (``last`` of a session; a reply adds session_id, revision)."""
+
+    timestamp: float
+    posterior: PosteriorOut | None = Field(description="null before the session's first fix")
+    update: UpdateInfo | None = Field(description="null when the filter (re)started")
+    restarted: bool
+    fix: ClientFixOut | LocalizeOut | None = Field(
+        description="the client's fix (/fixes) or the frame's localization (/frames)"
+    )
+    heading_known: bool = True
+
+
+class UpdateOut(SessionUpdate):
+    session_id: str
+    revision: int = Field(description="the session revision this update made")
+
+
+class SessionOut(Closed):
+    id: str
+    vehicle_id: str
+    filter: Literal["spf", "gsf"]
+    options: dict[str, Any] = Field(description="creation options and the filter's config")
+    created_at: float
+    updated_at: float
+    revision: int
+    n_frames: int
+    last_timestamp: float | None
+    last: SessionUpdate | None = None
+
+
+class HistoryPosterior(Closed):
+    mean: StateMean
+    covariance: list[list[float]] = Field(description="5x5 over (x, y, heading, speed, yaw_rate)")
+
+
+class HistoryEntry(Closed):
+    """One committed update of a session."""
+
+    revision: int = Field(description="the session revision this update made")
+    committed_at: float = Field(description="server time of the commit (Unix s)")
+    idempotency_key: str | None = Field(description="the client's key, if it sent one")
+    kind: Literal["fix", "frame"] = Field(description="/fixes, or an image (/frames, stream)")
+    timestamp: float = Field(description="the update's own time (s)")
+    status: Literal[
+        "started", "restarted", "fused", "fused_failing_gate", "rejected", "predicted", "waiting"
+    ] = Field(
+        description="started: the filter (re)started from this fix; restarted: a restart "
+        "after a run of gate failures; fused / fused_failing_gate: the fix was fused and "
+        "passed / failed the NIS gate; rejected: it failed the gate and was left out; "
+        "predicted: a frame without a fix moved the belief to its time; waiting: a frame "
+        "without a fix before the first fix"
+    )
+    accepted: bool = Field(description="the fix went into the belief")
+    nis: float | None = Field(description="normalised innovation squared (null: no update)")
+    fix_position: XYOut | None = Field(description="the fix (null: a frame without one)")
+    posterior: HistoryPosterior | None
+
+
+class HistoryOut(Closed):
+    session_id: str
+    revision: int = Field(description="the session's current revision")
+    capacity: int = Field(description="entries kept per session (CREDLOC_SESSIONS__HISTORY_LENGTH)")
+    entries: list[HistoryEntry] = Field(description="in revision order, oldest first")
+    more: bool = Field(description="entries after the last one returned were left out (limit)")
+
+
 # -- sessions: list and live feed ----------------------------------------------------
 class SessionSummary(Closed):
     id: str
@@ -379,3 +503,20 @@ class SessionEvent(HistoryEntry):
     chi2_threshold: float | None = Field(
         description="the chi-square gate on NIS for this update (null: no update)"
     )
+
+
+# -- admin error-model versions ---------------------------------------------------
+class VersionOut(Closed):
+    version: str
+    created_at: str | None
+    traversals: list[str] | None
+    n_records: int | None
+    build_seconds: float | None
+    calibration: dict[str, Any] | None = Field(description="the leave-one-out self-check")
+    reliability_diagram: str | None = Field(description="URL of the PNG, null without one")
+
+
+class VersionsOut(Closed):
+    current: str | None = Field(description="the version named in CURRENT")
+    served: str | None = Field(description="the version this replica serves")
+    versions: list[VersionOut] = Field(description="newest first")

@@ -9,7 +9,13 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SettingsDep
 from app.api.replies import LocalizeOut, error_responses
-from app.api.uploads import locate_checked, parse_levels, read_image, require_multipart
+from app.api.uploads import (
+    IMAGE_RULE,
+    locate_checked,
+    parse_levels,
+    read_image,
+    require_multipart,
+)
 from app.domain.geo import enu_to_geodetic
 from app.services.fixes import DEFAULT_LEVELS, inliers_dict, located_to_dict
 
@@ -39,7 +45,9 @@ async def localize(
     request: Request,
     runtime: RuntimeDep,
     settings: SettingsDep,
-    image: Annotated[UploadFile, File(description="the camera image (JPEG, PNG, ...)")],
+    image: Annotated[
+        UploadFile, File(description=f"the camera image (JPEG, PNG, ...), {IMAGE_RULE}")
+    ],
     levels: Annotated[
         str | None, Form(description="confidence levels, e.g. 0.68,0.95,0.997")
     ] = None,
@@ -55,7 +63,7 @@ async def localize(
     matches: Annotated[
         bool, Form(description="also return the winner's inlier matches (inlier_matches)")
     ] = False,
-) -> dict[str, Any]:
+) -> Any:
     """Localize one image: position, matched image, n_kpm and its bin, covariance, bounds, mixture."""
     require_multipart(request.headers.get("content-type"))
     data = await read_image(image, settings.limits.content_types)
