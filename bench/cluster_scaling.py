@@ -53,16 +53,25 @@ def time_pairs(bundle_dir: Path, pairs: list[tuple[str, str]], workers: int, out
         t0 = time.perf_counter()
         cluster.client.wait_for_workers(workers)
         started = time.perf_counter() - t0
+        cpu0 = worker_cpu(cluster)
         t0 = time.perf_counter()
         compute_pairs(cluster, bundle, pairs, cache, key, chunk_rows=chunk)
         wall = time.perf_counter() - t0
+        cpu = worker_cpu(cluster) - cpu0
     n = sum(len(bundle.table(q)) for q, _ in pairs)
     return {"workers": workers, "start_s": started, "wall_s": wall, "localizations": n,
-            "core_s_per_loc": wall * workers / n, "load": os.getloadavg()[0]}  # fmt: skip
+            "core_s_per_loc": wall * workers / n, "cpu_s_per_loc": cpu / n,
+            "load": os.getloadavg()[0]}  # fmt: skip
+
+
+def worker_cpu(cluster: BatchCluster) -> float:
+    """CPU seconds the workers' processes have used: the per-item cost a loaded machine
+    does not inflate (wall time on a shared machine counts other people's work)."""
+    return float(sum(cluster.client.run(time.process_time).values()))
 
 
 def time_extraction(bundle_dir: Path, n_images: int) -> float:
-    """Seconds per image to extract (decode + XFeat + dense VLAD), one thread."""
+    """CPU seconds per image to extract (decode + XFeat + dense VLAD), one thread."""
     from app.domain.features.presets import get_preset, make_extractor
     from app.domain.features.vlad import vlad
     from app.domain.imageio import load_image
@@ -77,13 +86,13 @@ def time_extraction(bundle_dir: Path, n_images: int) -> float:
     t = bundle.traversal_names("database")[0]
     rows = np.linspace(0, len(bundle.table(t)) - 1, n_images).round().astype(int)
     extractor.extract(load_image(bundle.image_path(t, 0).read_bytes(), preset.long_side), 16, True)
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # one thread: CPU time is the core-seconds, load or not
     for i in rows:
         img = load_image(bundle.image_path(t, int(i)).read_bytes(), preset.long_side)
         feats = extractor.extract(img, preset.max_keypoints, True)
         if feats.dense is not None:
             vlad(feats.dense, centroids)
-    return (time.perf_counter() - t0) / len(rows)
+    return (time.process_time() - t0) / len(rows)
 
 
 def main() -> None:
@@ -108,17 +117,19 @@ def main() -> None:
     base = rows[0]["wall_s"] * rows[0]["workers"]
     print(
         "\n| workers | cluster start | wall | localizations | core-s / localization | "
-        "per pair (this map) | speed-up | load (1 min) |"
+        "worker CPU / localization | per pair (this map, CPU) | speed-up | load (1 min) |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['workers']} | {r['start_s']:.1f} s | {r['wall_s']:.1f} s | {r['localizations']} "
-              f"| {r['core_s_per_loc'] * 1000:.1f} ms | {r['core_s_per_loc'] * per_trav:.1f} core-s "
+              f"| {r['core_s_per_loc'] * 1000:.1f} ms | {r['cpu_s_per_loc'] * 1000:.1f} ms "
+              f"| {r['cpu_s_per_loc'] * per_trav:.1f} core-s "
               f"| {base / r['wall_s']:.2f}x | {r['load']:.1f} |")  # fmt: skip
     ext = time_extraction(args.bundle, args.extract_images)
-    loc = rows[0]["core_s_per_loc"]  # one worker: the least contended figure
-    eff = {r["workers"]: base / r["wall_s"] / r["workers"] for r in rows}
-    e = min(eff.values())
+    loc = rows[0]["cpu_s_per_loc"]  # CPU, one worker: the least contended figure
+    # per-worker efficiency from CPU per item (a worker beside others pays for shared
+    # memory bandwidth and caches); the wall-time speed-up above also pays for the load
+    e = min(1.0, min(loc / r["cpu_s_per_loc"] for r in rows))
     big_per_trav = BIG_IMAGES / BIG_TRAVERSALS
     locs = BIG_TRAVERSALS * (BIG_TRAVERSALS - 1) * big_per_trav
     print(
@@ -126,7 +137,8 @@ def main() -> None:
     )
     print(f"projection for {BIG_IMAGES:,} images in {BIG_TRAVERSALS} traversals: {locs:,.0f} "
           f"localizations ({loc * big_per_trav / 60:.1f} core-min per pair), "
-          f"{BIG_IMAGES:,} extractions; per-worker efficiency {e:.2f} (worst measured)\n")  # fmt: skip
+          f"{BIG_IMAGES:,} extractions; per-worker CPU efficiency {e:.2f} (worst measured), "
+          f"every worker on its own core\n")  # fmt: skip
     print("| workers | build-map extraction | build-error-models pairs | rebuild |")
     print("|---:|---:|---:|---:|")
     for w in (8, 64):

@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
 
 CONFIDENCE_DEFAULT = (0.68, 0.95, 0.997)
 
@@ -33,9 +41,21 @@ def seconds(t: float) -> float:
     return t
 
 
+TIMESTAMP_BOUNDS = {"minimum": -MAX_TIMESTAMP_S, "maximum": MAX_TIMESTAMP_S}
 Timestamp = Annotated[
-    float, Field(allow_inf_nan=False, description="seconds"), AfterValidator(seconds)
+    float,
+    Field(allow_inf_nan=False, description="seconds", json_schema_extra=TIMESTAMP_BOUNDS),
+    AfterValidator(seconds),
 ]
+# checked by _check_cov (its messages say what is wrong); the schema states the shape
+Covariance = Annotated[
+    list[list[float]],
+    WithJsonSchema({
+        "type": "array", "minItems": 2, "maxItems": 2,
+        "items": {"type": "array", "minItems": 2, "maxItems": 2, "items": {"type": "number"}},
+        "description": "2x2, symmetric, positive definite (m^2), entries at most 1e14",
+    }),
+]  # fmt: skip
 
 
 def _check_cov(c: list[list[float]]) -> list[list[float]]:
@@ -46,7 +66,9 @@ def _check_cov(c: list[list[float]]) -> list[list[float]]:
         raise ValueError("covariance must be a finite 2x2 matrix")
     if np.abs(a).max() > MAX_VARIANCE_M2:
         raise ValueError(f"covariance entries must be at most {MAX_VARIANCE_M2:g} m^2 in size")
-    if not np.allclose(a, a.T, atol=1e-9 * max(1.0, float(np.abs(a).max()))):
+    # np.allclose(a, a.T, atol=...) written out (finite values; isclose's generality is slow)
+    atol = 1e-9 * max(1.0, float(np.abs(a).max()))
+    if (np.abs(a - a.T) > atol + 1e-5 * np.abs(a.T)).any():
         raise ValueError("covariance must be symmetric")
     if np.linalg.eigvalsh(a).min() <= 0:
         raise ValueError("covariance must be positive definite")
@@ -54,18 +76,18 @@ def _check_cov(c: list[list[float]]) -> list[list[float]]:
 
 
 class XY(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     x: Coordinate
     y: Coordinate
 
 
 class MixtureComponent(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     weight: float = Field(gt=0.0, le=1.0, allow_inf_nan=False)
     mean: list[Coordinate] = Field(
         min_length=2, max_length=2, description="error mean (m), map frame"
     )
-    covariance: list[list[float]]
+    covariance: Covariance
     wrong_place: bool = Field(
         False,
         description="the map's wrong-place floor (as /v1/localize marks it): fused, but left "
@@ -76,7 +98,7 @@ class MixtureComponent(BaseModel):
 
 
 class OdometryIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     speed: float | None = Field(
         None, ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False, description="m/s"
     )
@@ -88,7 +110,7 @@ class OdometryIn(BaseModel):
 
 
 class SessionOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     preset: Literal["car", "pedestrian"] = "car"
     chi2_level: float | None = Field(None, gt=0.0, lt=1.0, allow_inf_nan=False)
     reject_outliers: bool | None = Field(None, strict=True)  # true or false, not "yes" or 1
@@ -109,6 +131,7 @@ class SessionOptions(BaseModel):
 class SessionCreate(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [{"vehicle_id": "car-17", "filter": "gsf", "options": {"preset": "car"}}]
         },
@@ -129,6 +152,7 @@ class FixIn(BaseModel):
 
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [
                 {
@@ -137,13 +161,18 @@ class FixIn(BaseModel):
                     "covariance": [[1.2, 0.1], [0.1, 0.4]],
                     "heading": 1.57,
                 }
-            ]
+            ],
+            # a fix needs a covariance or a mixture (the model validator says so too)
+            "anyOf": [
+                {"required": ["covariance"], "properties": {"covariance": {"type": "array"}}},
+                {"required": ["gmm"], "properties": {"gmm": {"type": "array"}}},
+            ],
         },
     )
     timestamp: Timestamp
     position: XY
-    covariance: list[list[float]] | None = None
-    gmm: list[MixtureComponent] | None = Field(None, max_length=16)
+    covariance: Covariance | None = None
+    gmm: list[MixtureComponent] | None = Field(None, min_length=1, max_length=16)
     heading: float | None = Field(
         None, allow_inf_nan=False, description="rad, used to start the filter"
     )
@@ -173,73 +202,8 @@ class FixIn(BaseModel):
         return self
 
 
-class SessionOut(BaseModel):
-    id: str
-    vehicle_id: str
-    filter: str
-    options: dict[str, Any]
-    created_at: float
-    updated_at: float
-    revision: int
-    n_frames: int
-    last_timestamp: float | None
-    last: dict[str, Any] | None = None
-
-
-# -- admin: background jobs and map versions ------------------------------------------
+# -- admin: map changes ------------------------------------------------------------
 TRAVERSAL_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # = app.pipeline.traversals.TRAVERSAL_NAME
-
-
-class ErrorDetail(BaseModel):
-    code: str
-    message: str
-    detail: Any = None
-
-
-class ErrorOut(BaseModel):
-    """Every error reply: ``{"error": {"code", "message", "detail"}}``."""
-
-    error: ErrorDetail
-
-
-class JobProgress(BaseModel):
-    stage: str | None = Field(None, description="e.g. cross-validation")
-    done: int | None = Field(None, description="tasks finished (cached ones included)")
-    total: int | None = None
-    item: str | None = Field(None, description="the task that just finished")
-
-
-class JobOut(BaseModel):
-    """A background job (any replica's), as kept in the shared job store."""
-
-    id: str
-    kind: Literal["error-models", "add-traversal", "retire-traversal"]
-    params: dict[str, Any] = Field(description="add-traversal: src, name; retire-traversal: name")
-    state: Literal["queued", "running", "succeeded", "failed"]
-    replica: str = Field(description="host:pid of the replica running it")
-    created_at: float
-    started_at: float | None
-    finished_at: float | None
-    heartbeat_at: float | None = Field(description="last lease renewal (every 2 s while running)")
-    progress: JobProgress
-    result: dict[str, Any] | None = Field(
-        description="on success: version, map_version, served_here, warnings (and for a "
-        "traversal change its vocabulary_fit and seconds per stage)"
-    )
-    error: str | None
-    log_tail: list[str]
-    pid: int | None = Field(None, description="the job's child process on its replica")
-
-
-class JobAccepted(BaseModel):
-    job_id: str
-    kind: str
-    state: str
-    status_url: str
-
-
-class JobList(BaseModel):
-    jobs: list[JobOut] = Field(description="newest first, every replica's")
 
 
 class TraversalAddIn(BaseModel):
@@ -251,18 +215,3 @@ class TraversalAddIn(BaseModel):
                      description="folder relative to CREDLOC_IMPORT_ROOT, e.g. 'drive-0412'")  # fmt: skip
     name: str | None = Field(None, pattern=TRAVERSAL_NAME,
                              description="traversal name (default: the folder's name)")  # fmt: skip
-
-
-class MapVersionOut(BaseModel):
-    version: str = Field(description="m + 12 hex digits of the content: same map, same name")
-    traversals: list[str]
-    created_at: str
-    parent: str | None
-    change: dict[str, Any] = Field(description="{kind: build|add|retire|legacy, traversal?}")
-    error_model_versions: list[str] = Field(description="error-model versions fitted on it")
-
-
-class MapVersionList(BaseModel):
-    current: str | None = Field(description="the map version CURRENT's error models name")
-    served: str | None = Field(description="the map version this replica serves")
-    versions: list[MapVersionOut] = Field(description="newest first")

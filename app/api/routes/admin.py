@@ -13,16 +13,16 @@ from starlette.concurrency import run_in_threadpool
 from app.api.auth import AdminDep
 from app.api.deps import RuntimeDep, SettingsDep
 from app.api.errors import ApiError
-from app.api.schemas import (
-    TRAVERSAL_NAME,
-    ErrorOut,
+from app.api.replies import (
     JobAccepted,
     JobList,
     JobOut,
     MapVersionList,
     MapVersionOut,
-    TraversalAddIn,
+    VersionsOut,
+    error_responses,
 )
+from app.api.schemas import TRAVERSAL_NAME, TraversalAddIn
 from app.services.rebuild import JobBusy
 from app.services.runtime import MapRuntime
 from app.storage.jobs import JobStoreUnavailable
@@ -30,16 +30,7 @@ from app.storage.map_versions import list_map_versions
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"])
 
-AUTH_ERRORS: dict[int | str, dict[str, Any]] = {
-    401: {"model": ErrorOut, "description": "no bearer token"},
-    403: {"model": ErrorOut, "description": "wrong token, or the admin API is disabled"},
-}
-STORE_DOWN: dict[int | str, dict[str, Any]] = {
-    503: {"model": ErrorOut, "description": "job store (Redis) or map unavailable"}
-}
-BUSY: dict[int | str, dict[str, Any]] = {
-    409: {"model": ErrorOut, "description": "a job (any replica's) holds the map: `detail` is it"}
-}
+AUTH = (401, 403)
 
 
 def _start(request: Request, runtime: MapRuntime, kind: str, params: dict[str, Any]) -> JobAccepted:
@@ -58,19 +49,22 @@ def _start(request: Request, runtime: MapRuntime, kind: str, params: dict[str, A
 
 
 @router.post(
-    "/error-models/rebuild", status_code=status.HTTP_202_ACCEPTED,
-    responses={**AUTH_ERRORS, **BUSY, **STORE_DOWN},
-)  # fmt: skip
+    "/error-models/rebuild",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobAccepted,
+    responses=error_responses(*AUTH, 409, 503),
+)
 async def rebuild(request: Request, _: AdminDep, runtime: RuntimeDep) -> JobAccepted:
     """Start an error-model rebuild (cross-validation + fit) outside the request path."""
     return await run_in_threadpool(_start, request, runtime, "error-models", {})
 
 
 @router.post(
-    "/traversals", status_code=status.HTTP_202_ACCEPTED,
-    responses={**AUTH_ERRORS, **BUSY, **STORE_DOWN,
-               422: {"model": ErrorOut, "description": "src or name unusable"}},
-)  # fmt: skip
+    "/traversals",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobAccepted,
+    responses=error_responses(*AUTH, 409, 422, 503),
+)
 async def add_traversal(
     body: TraversalAddIn, request: Request, _: AdminDep, runtime: RuntimeDep, settings: SettingsDep
 ) -> JobAccepted:
@@ -85,10 +79,11 @@ async def add_traversal(
 
 
 @router.delete(
-    "/traversals/{name}", status_code=status.HTTP_202_ACCEPTED,
-    responses={**AUTH_ERRORS, **BUSY, **STORE_DOWN,
-               404: {"model": ErrorOut, "description": "no such served traversal"}},
-)  # fmt: skip
+    "/traversals/{name}",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobAccepted,
+    responses=error_responses(*AUTH, 404, 409, 503),
+)
 async def retire_traversal(
     name: Annotated[str, PathParam(pattern=TRAVERSAL_NAME)],
     request: Request, _: AdminDep, runtime: RuntimeDep,
@@ -104,16 +99,13 @@ async def retire_traversal(
     return await run_in_threadpool(_start, request, runtime, "retire-traversal", {"name": name})
 
 
-@router.get("/jobs", responses={**AUTH_ERRORS, **STORE_DOWN})
+@router.get("/jobs", response_model=JobList, responses=error_responses(*AUTH, 503))
 async def list_jobs(request: Request, _: AdminDep) -> JobList:
     """Every replica's jobs, newest first (the last 50)."""
     return JobList(jobs=[JobOut(**j) for j in await run_in_threadpool(_jobs, request)])
 
 
-@router.get(
-    "/jobs/{job_id}",
-    responses={**AUTH_ERRORS, **STORE_DOWN, 404: {"model": ErrorOut, "description": "no such job"}},
-)
+@router.get("/jobs/{job_id}", response_model=JobOut, responses=error_responses(*AUTH, 404, 503))
 async def get_job(job_id: str, request: Request, _: AdminDep) -> JobOut:
     """A job's state and progress, whichever replica runs it."""
     job = await run_in_threadpool(_job, request, job_id)
@@ -152,7 +144,7 @@ def _import_source(root: Path | None, src: str) -> Path:
     return path
 
 
-@router.get("/map-versions", responses={**AUTH_ERRORS})
+@router.get("/map-versions", response_model=MapVersionList, responses=error_responses(*AUTH, 503))
 async def map_versions(_: AdminDep, runtime: RuntimeDep) -> MapVersionList:
     """Map versions (which traversals each serves), which is current, which is served here."""
     return await run_in_threadpool(_map_versions, runtime)
@@ -182,7 +174,7 @@ def _map_versions(runtime: MapRuntime) -> MapVersionList:
     )
 
 
-@router.get("/error-models")
+@router.get("/error-models", response_model=VersionsOut, responses=error_responses(*AUTH, 503))
 async def list_versions(_: AdminDep, runtime: RuntimeDep) -> dict[str, Any]:
     """Error-model versions with their calibration summary and map version; which is served."""
     return await run_in_threadpool(_versions, runtime)
@@ -209,7 +201,14 @@ def _versions(runtime: Any) -> dict[str, Any]:
             "versions": out}  # fmt: skip
 
 
-@router.get("/error-models/{version}/reliability.png", response_class=FileResponse)
+@router.get(
+    "/error-models/{version}/reliability.png",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "the PNG"},
+        **error_responses(*AUTH, 404, 503),
+    },
+)
 async def reliability_png(version: str, _: AdminDep, runtime: RuntimeDep) -> FileResponse:
     """The version's leave-one-out reliability diagram."""
     if version not in runtime.store.versions():

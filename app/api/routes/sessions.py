@@ -7,35 +7,43 @@ from dataclasses import replace
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile, status
 from pydantic import AfterValidator
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SessionsDep, SettingsDep
+from app.api.idempotency import (
+    REPLAYED_HEADER,
+    IdempotencyKeyHeader,
+    fix_idempotency,
+    frame_idempotency,
+)
+from app.api.replies import HistoryOut, SessionOut, UpdateOut, error_responses
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
     MAX_SPEED,
     MAX_YAW_RATE,
+    TIMESTAMP_BOUNDS,
     FixIn,
     OdometryIn,
     SessionCreate,
-    SessionOut,
     seconds,
 )
-from app.api.uploads import locate_checked, read_image, require_multipart
+from app.api.uploads import IMAGE_RULE, locate_checked, read_image, require_multipart
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
-from app.storage.sessions import SessionRecord
+from app.storage.sessions import Committed, Idempotency, SessionRecord
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 
 
-def session_out(record: SessionRecord) -> SessionOut:
-    return SessionOut(
-        id=record.id, vehicle_id=record.vehicle_id, filter=record.filter, options=record.options,
-        created_at=record.created_at, updated_at=record.updated_at, revision=record.revision,
-        n_frames=record.n_frames, last_timestamp=record.last_timestamp, last=record.last,
-    )  # fmt: skip
+def session_out(record: SessionRecord) -> dict[str, Any]:
+    return {
+        "id": record.id, "vehicle_id": record.vehicle_id, "filter": record.filter,
+        "options": record.options, "created_at": record.created_at,
+        "updated_at": record.updated_at, "revision": record.revision,
+        "n_frames": record.n_frames, "last_timestamp": record.last_timestamp, "last": record.last,
+    }  # fmt: skip
 
 
 def odometry_of(odo: OdometryIn | None, timestamp: float) -> Odometry | None:
@@ -74,40 +82,90 @@ def measurement_of(fix: FixIn) -> Measurement:
     )
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionOut)
-async def create_session(body: SessionCreate, sessions: SessionsDep) -> SessionOut:
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=SessionOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(503),
+)
+async def create_session(body: SessionCreate, sessions: SessionsDep) -> Any:
     """Open a filter session for one vehicle."""
     opts = body.options.model_dump(exclude_none=True)
     return session_out(await run_in_threadpool(sessions.create, body.vehicle_id, body.filter, opts))
 
 
-@router.get("/{session_id}", response_model=SessionOut)
-async def get_session(session_id: str, sessions: SessionsDep) -> SessionOut:
+@router.get(
+    "/{session_id}",
+    response_model=SessionOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(404, 409, 503),
+)
+async def get_session(session_id: str, sessions: SessionsDep) -> Any:
     """A session's configuration and its latest posterior."""
     return session_out(await run_in_threadpool(sessions.get, session_id))
 
 
-@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete(
+    "/{session_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    response_class=Response,
+    responses=error_responses(404, 503),
+)
 async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
     """Close a session."""
     await run_in_threadpool(sessions.delete, session_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.post("/{session_id}/fixes")
+@router.get(
+    "/{session_id}/history", response_model=HistoryOut, responses=error_responses(404, 409, 503)
+)
+async def get_history(
+    session_id: str,
+    sessions: SessionsDep,
+    after_revision: Annotated[int, Query(ge=0, description="entries after this revision")] = 0,
+    limit: Annotated[int | None, Query(ge=1, le=100_000, description="at most this many")] = None,
+) -> HistoryOut:
+    """The session's committed updates, oldest first (the last CREDLOC_SESSIONS__HISTORY_LENGTH)."""
+    h = await run_in_threadpool(sessions.history, session_id, after_revision, limit)
+    return HistoryOut.model_validate(h, from_attributes=True)
+
+
+def reply_of(done: Committed, request: Request, response: Response | None) -> dict[str, Any]:
+    """An update's answer; a replay says so in a header (WebSocket: ``replayed``)."""
+    if done.replayed:
+        request.app.state.metrics.idempotent_replays.inc()
+        if response is not None:
+            response.headers[REPLAYED_HEADER] = "true"
+    return {"session_id": done.session_id, "revision": done.revision, **done.reply}
+
+
+@router.post(
+    "/{session_id}/fixes",
+    response_model=UpdateOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(404, 409, 503),
+)
 async def post_fix(
-    session_id: str, fix: FixIn, sessions: SessionsDep, request: Request
-) -> dict[str, Any]:
+    session_id: str,
+    fix: FixIn,
+    sessions: SessionsDep,
+    request: Request,
+    response: Response,
+    idempotency_key: IdempotencyKeyHeader = None,
+) -> Any:
     """Fuse a fix computed elsewhere (position + covariance and/or mixture)."""
     m = measurement_of(fix)
     odo = odometry_of(fix.odometry, fix.timestamp)
     fix_info = {"kind": "client", "position": {"x": fix.position.x, "y": fix.position.y}}
+    idem = fix_idempotency(idempotency_key, fix)
     t0 = time.perf_counter()
-    record, out = await run_in_threadpool(
-        sessions.apply_fix, session_id, m, fix.heading, odo, fix_info
+    done = await run_in_threadpool(
+        sessions.apply_fix, session_id, m, fix.heading, odo, fix_info, idem
     )
     request.app.state.metrics.observe_stages({"filter": (time.perf_counter() - t0) * 1000.0})
-    return {"session_id": record.id, "revision": record.revision, **out}
+    return reply_of(done, request, response)
 
 
 def frame_measurement(
@@ -136,10 +194,14 @@ def process_frame(
     data: bytes,
     timestamp: float,
     odo: Odometry | None,
-) -> dict[str, Any]:
-    """Localize a frame and fuse it into the session (runs in a worker thread)."""
+    idem: Idempotency | None = None,
+) -> tuple[Committed, Any]:
+    """Localize a frame and fuse it into the session (runs in a worker thread); the
+    update and the localization (None: a replay, answered without localizing)."""
     from app.services.fixes import located_to_dict
 
+    if idem is not None and (seen := sessions.replay(session_id, idem)) is not None:
+        return seen, None
     record = sessions.get(session_id)
     located = locate_checked(runtime.locate, data)
     fix = located_to_dict(located)
@@ -147,24 +209,34 @@ def process_frame(
     heading = located.result.winner.pose.heading if located.result.winner else None
     t0 = time.perf_counter()
     if m is None:
-        new, out = sessions.apply_no_fix(session_id, timestamp, odo, fix)
+        done = sessions.apply_no_fix(session_id, timestamp, odo, fix, idem)
     else:
-        new, out = sessions.apply_fix(session_id, m, heading, odo, fix)
+        done = sessions.apply_fix(session_id, m, heading, odo, fix, idem, "frame")
     # the filter stage (load, update, store) joins the frame's localization timings
     located.timings_ms["filter"] = round((time.perf_counter() - t0) * 1000.0, 3)
-    return {"session_id": new.id, "revision": new.revision, "located": located, **out}
+    return done, located
 
 
-@router.post("/{session_id}/frames")
+@router.post(
+    "/{session_id}/frames",
+    response_model=UpdateOut,
+    response_model_exclude_unset=True,
+    responses=error_responses(404, 409, 503),
+)
 async def post_frame(
     session_id: str,
     request: Request,
+    response: Response,
     sessions: SessionsDep,
     runtime: RuntimeDep,
     settings: SettingsDep,
-    image: Annotated[UploadFile, File(description="the camera frame")],
+    image: Annotated[UploadFile, File(description=f"the camera frame, {IMAGE_RULE}")],
     timestamp: Annotated[
-        float, Form(allow_inf_nan=False, description="capture time (s)"), AfterValidator(seconds)
+        float,
+        Form(
+            allow_inf_nan=False, description="capture time (s)", json_schema_extra=TIMESTAMP_BOUNDS
+        ),
+        AfterValidator(seconds),
     ],
     speed: Annotated[float | None, Form(ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False)] = None,
     speed_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.5,
@@ -172,18 +244,20 @@ async def post_frame(
         float | None, Form(ge=-MAX_YAW_RATE, le=MAX_YAW_RATE, allow_inf_nan=False)
     ] = None,
     yaw_rate_std: Annotated[float, Form(gt=0, le=MAX_ODOMETRY_STD, allow_inf_nan=False)] = 0.05,
-) -> dict[str, Any]:
+    idempotency_key: IdempotencyKeyHeader = None,
+) -> Any:
     """Localize a frame and fuse it into the session's filter; returns fix and posterior."""
     require_multipart(request.headers.get("content-type"))
     data = await read_image(image, settings.limits.content_types)
-    odo = odometry_of(
-        OdometryIn(speed=speed, speed_std=speed_std, yaw_rate=yaw_rate, yaw_rate_std=yaw_rate_std),
-        timestamp,
+    odometry = OdometryIn(
+        speed=speed, speed_std=speed_std, yaw_rate=yaw_rate, yaw_rate_std=yaw_rate_std
     )
+    idem = frame_idempotency(idempotency_key, timestamp, odometry, data)
     runtime.maybe_follow_current()
-    out = await run_in_threadpool(
-        process_frame, sessions, runtime, session_id, data, timestamp, odo
-    )
-    located = out.pop("located")
-    request.app.state.metrics.observe_located(located)
-    return out
+    done, located = await run_in_threadpool(
+        process_frame, sessions, runtime, session_id, data, timestamp,
+        odometry_of(odometry, timestamp), idem,
+    )  # fmt: skip
+    if located is not None:
+        request.app.state.metrics.observe_located(located)
+    return reply_of(done, request, response)
