@@ -60,3 +60,14 @@ def test_a_wrong_method_is_405_with_allow(client: TestClient) -> None:
     r = client.put("/v1/sessions")
     assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
     assert set(r.headers["allow"].replace(" ", "").split(",")) == {"POST"}
+
+
+def test_the_session_list_refuses_unknown_query_parameters(client: TestClient) -> None:
+    """ST201: ``GET /v1/sessions?=false`` was answered 200 (FastAPI ignores query
+    parameters it does not declare) although the schema allows only ``limit``."""
+    auth = {"Authorization": "Bearer t"}
+    for query in ("?=false", "?limt=5", "?limit=5&x=1"):
+        r = client.get("/v1/sessions" + query, headers=auth)
+        assert r.status_code == 422, (query, r.text)
+        assert r.json()["error"]["code"] == "invalid_parameters"
+    assert client.get("/v1/sessions?limit=5", headers=auth).status_code == 200
