@@ -108,7 +108,8 @@ class RateLimitMiddleware:
         self.app, self.limiter = app, limiter
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        path = scope["path"]
+        # lifespan and websocket scopes pass through (a lifespan scope has no path)
+        path = scope.get("path", "")
         if (
             scope["type"] != "http"
             or not self.limiter.enabled
