@@ -4,6 +4,7 @@ The app runs on the tiny simulated map."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from app.api.ratelimit import Limit, RateLimiter
+from app.api.ratelimit import Limit, RateLimiter, RateLimitMiddleware
 from app.config import LimitSettings, RateLimitSettings, Settings
 from app.main import create_app
 from app.storage.bundle import open_bundle
@@ -197,6 +198,20 @@ def test_the_bucket_refills_at_the_rate() -> None:
     assert limiter.take("c") == pytest.approx(0.5)
     now[0] = 0.5
     assert limiter.take("c") == 0.0 and limiter.take("other") == 0.0
+
+
+@pytest.mark.parametrize("per_s", [0.0, 50.0], ids=["limits-off", "limits-on"])
+def test_the_lifespan_passes_through_the_rate_limiter(per_s: float) -> None:
+    """A lifespan scope has no path: reading one broke every start-up (uvicorn then serves
+    with the lifespan skipped, so /readyz stays 503 and no map is loaded)."""
+    seen: list[str] = []
+
+    async def app(scope: dict, receive: object, send: object) -> None:
+        seen.append(scope["type"])
+
+    middleware = RateLimitMiddleware(app, RateLimiter(Limit(per_s, 10)))  # type: ignore[arg-type]
+    asyncio.run(middleware({"type": "lifespan", "state": {}}, None, None))  # type: ignore[arg-type]
+    assert seen == ["lifespan"]
 
 
 # -- CORS -------------------------------------------------------------------------------
