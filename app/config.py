@@ -60,6 +60,11 @@ class LocalizerSettings(BaseModel):
     feature_cache_mb: float = Field(
         256.0, ge=0, description="map-image features kept in memory (LRU); 0: read every time"
     )
+    torch_threads: int | None = Field(
+        None, ge=1, le=64,
+        description="torch threads per replica; None: OMP_NUM_THREADS if set, else cores (at "
+        "most 4). Replicas on one host: keep replicas x threads <= cores",
+    )  # fmt: skip
 
 
 class FilterSettings(BaseModel):

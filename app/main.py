@@ -125,6 +125,8 @@ def localizer_config(settings: Settings) -> LocalizerConfig:
         changes["query_keypoints"] = s.query_keypoints
     if s.min_inliers is not None:
         changes["min_inliers"] = s.min_inliers
+    if s.torch_threads is not None:
+        changes["torch_threads"] = s.torch_threads
     return LocalizerConfig(**changes)
 
 

@@ -22,14 +22,28 @@ _torch_threads: int | None = None
 _blas_limited = False
 
 
+def default_torch_threads() -> int:
+    """``OMP_NUM_THREADS`` when it is set to a positive integer, else cores, at most 4.
+
+    torch.set_num_threads overrides the environment, so without this a process started
+    with ``OMP_NUM_THREADS=1`` (one of several sharing the cores) still ran a pool per
+    core, and OpenMP threads barrier-waiting on a descheduled sibling made each step
+    many times slower (docs/service.md, "Threads and replicas per host").
+    """
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    return max(1, min(4, os.cpu_count() or 1))
+
+
 def configure_torch_threads(n: int | None = None) -> int:
-    """Set torch's intra-op threads once per process (default: cores, at most 4).
+    """Set torch's intra-op threads once per process (default: :func:`default_torch_threads`).
 
     A localisation request is small, so a handful of threads saturates it; more
     threads than cores only adds contention between concurrent requests.
     """
     global _torch_threads
-    n = n or max(1, min(4, os.cpu_count() or 1))
+    n = n or default_torch_threads()
     with _lock:
         if _torch_threads != n:
             torch.set_num_threads(n)
