@@ -180,10 +180,9 @@ def _report_build(result: dict[str, Any], progress_json: bool) -> None:
                           "map_version": result.get("map_version"), "warnings": warnings}),
               flush=True)  # fmt: skip
     else:
-        print(f"error models {result['version']} (map version {result.get('map_version')}): "
-              f"{len(result['traversals'])} traversals, "
+        print(f"error models {result['version']}: {len(result['traversals'])} traversals, "
               f"{result['n_fixed_records']} fixes of {result['n_records']} records, "
-              f"{result['build_seconds']} s")  # fmt: skip
+              f"{result['build_seconds']} s, map version {result.get('map_version')}")  # fmt: skip
         if warnings:
             print(f"self-check: {len(warnings)} coverage warning(s) (the version is committed; "
                   "see docs/error_models.md):", file=sys.stderr)  # fmt: skip

@@ -9,8 +9,9 @@ From a built bundle, makes two work copies under ``--out`` (the bundle is only r
   and every index (``build-map``) and all (L+1)L pairs (``build-error-models``).
 
 Both run the CLI's code in this process with the embedded LocalCluster (``--workers``)
-and no self-check. Prints wall time per stage, the images extracted and the pair
-tasks run, and the ratio. ``--project-images`` / ``--project-traversals`` price a
+and no self-check. Prints wall time and CPU time (this process and its finished worker
+processes: the core-seconds, which a loaded machine does not inflate) per stage, the
+images extracted and the pair tasks run, and both ratios. ``--project-images`` / ``--project-traversals`` price a
 larger map of the same kind (e.g. the paper preset: 21,435 images, 9 database
 traversals of ~1,790 plus 3 query traversals) from the measured per-image extraction
 and per-localization costs.
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import time
 from pathlib import Path
@@ -30,6 +32,16 @@ from app.pipeline.mapbuild import build_map
 from app.pipeline.modelbuild import build_error_models
 from app.pipeline.traversals import add_traversal
 from app.storage.bundle import open_bundle
+
+
+def cpu_s() -> float:
+    """CPU seconds of this process and of every child it has waited for (the embedded
+    cluster's nannies, which wait for their workers): read after the cluster closed."""
+    own, kids = (
+        resource.getrusage(resource.RUSAGE_SELF),
+        resource.getrusage(resource.RUSAGE_CHILDREN),
+    )
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def export_csv(bundle_dir: Path, name: str, out: Path) -> Path:
@@ -92,31 +104,36 @@ def main() -> None:
     n_new = len(src.table(args.traversal))
     drive = export_csv(args.bundle, args.traversal, args.out / "drive" / args.traversal)
     base = without(args.bundle, args.traversal, args.out / "add")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_s()
     added = add_traversal(base, drive, self_check=False, n_workers=args.workers)
-    add_s = time.perf_counter() - t0
+    add_s, add_cpu = time.perf_counter() - t0, cpu_s() - c0
     sec = added["seconds"]
-    print(f"add-traversal {args.traversal} ({n_new} images) to a map of L = {L}: {add_s:.1f} s "
+    print(f"add-traversal {args.traversal} ({n_new} images) to a map of L = {L}: {add_s:.1f} s, "
+          f"{add_cpu:.1f} CPU-s "
           f"(import {sec['import']} s, map {sec['map']} s, models {sec['models']} s; "
           f"{added['error_models']['batch']['tasks']} pair tasks; load {os.getloadavg()[0]:.1f})")  # fmt: skip
     print(f"vocabulary fit: {added['map']['vocabulary_fit'][args.traversal]['message']}")
     if not args.full:
         return
     full_dir = from_images(args.bundle, args.out / "full")
-    t0 = time.perf_counter()
-    build_map(full_dir, progress=False)
-    map_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_s()
+    build_map(full_dir, progress=False, n_workers=args.workers)
+    map_s, map_cpu = time.perf_counter() - t0, cpu_s() - c0
+    t0, c0 = time.perf_counter(), cpu_s()
     build_error_models(full_dir, self_check=False, n_workers=args.workers)
-    models_s = time.perf_counter() - t0
-    full_s = map_s + models_s
+    models_s, models_cpu = time.perf_counter() - t0, cpu_s() - c0
+    full_s, full_cpu = map_s + models_s, map_cpu + models_cpu
     n_all = sum(len(src.table(t)) for t in src.traversal_names())
-    print(f"full rebuild of the L+1 map ({n_all} images): {full_s:.1f} s (build-map {map_s:.1f} s, "
-          f"build-error-models {models_s:.1f} s; load {os.getloadavg()[0]:.1f})")  # fmt: skip
-    print(f"add-traversal / full rebuild: {add_s / full_s:.1%}")
-    # per-item costs from the full run: extraction per image, localization per pair frame
-    per_image = map_s / n_all
-    per_loc = models_s / ((L + 1) * L * (n_all / (L + 1 + len(src.traversal_names("query")))))
+    print(f"full rebuild of the L+1 map ({n_all} images): {full_s:.1f} s, {full_cpu:.1f} CPU-s "
+          f"(build-map {map_s:.1f} s / {map_cpu:.1f} CPU-s, build-error-models {models_s:.1f} s / "
+          f"{models_cpu:.1f} CPU-s; load {os.getloadavg()[0]:.1f})")  # fmt: skip
+    print(
+        f"add-traversal / full rebuild: {add_s / full_s:.1%} of the wall time, "
+        f"{add_cpu / full_cpu:.1%} of the CPU time"
+    )
+    # per-item CPU costs from the full run: extraction per image, localization per pair frame
+    per_image = map_cpu / n_all
+    per_loc = models_cpu / ((L + 1) * L * (n_all / (L + 1 + len(src.traversal_names("query")))))
     big_l, per_t, n_big = args.project_traversals, args.project_per_traversal, args.project_images
     add_big = per_t * per_image + 2 * (big_l - 1) * per_t * per_loc
     full_big = n_big * per_image + big_l * (big_l - 1) * per_t * per_loc
