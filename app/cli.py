@@ -206,8 +206,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         report = evaluate_filters(
             Path(args.bundle), args.queries, corrupt=args.corrupt,
             out_dir=Path(args.out) if args.out else None, pair_stride=args.pair_stride,
-            reject_outliers=args.reject_outliers,
-            **({} if args.restart_after is None else {"restart_after": args.restart_after}),
+            reject_outliers=True if args.reject_outliers else None,
+            restart_after=args.restart_after, paper=args.paper,
         )  # fmt: skip
     _print_json(report) if args.json else print(json.dumps(report, indent=1))
     return 0
@@ -366,13 +366,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--out", help="folder for PNG / markdown reports")
     s.add_argument(
+        "--paper", action="store_true",
+        help="filters: the paper's Table II settings (every fix fused, an R that covers "
+        "wrong places) instead of the product defaults a session gets",
+    )  # fmt: skip
+    s.add_argument(
         "--reject-outliers", action="store_true",
-        help="filters: do not fuse fixes that fail the chi-square gate (off, as in the paper)",
+        help="filters: do not fuse fixes that fail the chi-square gate (the product "
+        "default; off with --paper)",
     )  # fmt: skip
     s.add_argument(
         "--restart-after", type=_int_at_least(0), default=None, metavar="K",
         help="filters: restart from the fix that makes K in a row fail the gate (default: "
-        "the service's, filters.config.RESTART_AFTER; 0: never, the paper's filters)",
+        "the motion preset's product default, or RESTART_AFTER with --paper; 0: never)",
     )  # fmt: skip
     _error_model_args(s)
     s.add_argument("--json", action="store_true")

@@ -13,8 +13,6 @@ from pathlib import Path
 from pydantic import BaseModel, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from app.domain.filters.config import RESTART_AFTER
-
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MAP_DIR = REPO_ROOT / "models" / "demo"
 
@@ -41,10 +39,13 @@ class LocalizerSettings(BaseModel):
 
 
 class FilterSettings(BaseModel):
-    chi2_level: float = Field(0.99, gt=0.0, lt=1.0)
-    reject_outliers: bool = False
-    restart_after: int = Field(
-        RESTART_AFTER, ge=0, le=1000, description="fixes in a row failing the gate before a restart"
+    """Service-wide session defaults; None: the motion preset's product default
+    (``app.domain.filters.config.PRODUCT_DEFAULTS``)."""
+
+    chi2_level: float | None = Field(None, gt=0.0, lt=1.0)
+    reject_outliers: bool | None = None
+    restart_after: int | None = Field(
+        None, ge=0, le=1000, description="fixes in a row failing the gate before a restart"
     )
     gsf_components: int = Field(2, ge=1, le=16)
 

@@ -197,6 +197,11 @@ class Measurement:
 
     ``heading`` (map frame, optional) is the heading of the matched map image: what a
     filter starts from when it (re)initialises on this fix.
+
+    ``wrong_place_prob`` epsilon in [0, 1) is the probability that the fix is at a wrong
+    place, its error then ``N(0, wrong_place_cov)`` (map frame) instead of ``error``:
+    the sigma-point filter weighs the fix by how much likelier the one than the other
+    explains it (``filters/spf.py``). 0 (the default) takes ``error`` as the whole truth.
     """
 
     timestamp: float
@@ -206,6 +211,8 @@ class Measurement:
     source: dict[str, Any] = field(default_factory=dict)
     persistent_fraction: float = 0.0
     heading: float | None = None
+    wrong_place_prob: float = 0.0
+    wrong_place_cov: FloatArray | None = None
 
     def __post_init__(self) -> None:
         p = _as_float(self.position, "position").reshape(-1)
@@ -226,6 +233,21 @@ class Measurement:
             object.__setattr__(self, "heading", float(self.heading))
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "persistent_fraction", rho)
+        self._check_wrong_place()
+
+    def _check_wrong_place(self) -> None:
+        eps = float(self.wrong_place_prob)
+        if not 0.0 <= eps < 1.0:
+            raise ValueError(f"wrong_place_prob must be in [0, 1), got {eps!r}")
+        object.__setattr__(self, "wrong_place_prob", eps)
+        if self.wrong_place_cov is None:
+            if eps > 0.0:
+                raise ValueError("a wrong_place_prob > 0 needs its wrong_place_cov")
+            return
+        cov = _as_float(self.wrong_place_cov, "wrong_place_cov")
+        if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
+            raise ValueError(f"wrong_place_cov must be a finite (2, 2), got {cov.shape}")
+        object.__setattr__(self, "wrong_place_cov", cov)
 
     def persistent_cov(self) -> FloatArray | None:
         """rho * error.cov (map frame), or None when nothing persists."""
@@ -243,7 +265,8 @@ class Measurement:
         if mix is not None:
             mix = GaussianMixture(mix.weights, mix.means, keep * mix.covs)
         return Measurement(self.timestamp, self.position, err, mix, self.source,
-                           heading=self.heading)  # fmt: skip
+                           heading=self.heading, wrong_place_prob=self.wrong_place_prob,
+                           wrong_place_cov=self.wrong_place_cov)  # fmt: skip
 
 
 def wrap_angle(a: npt.ArrayLike) -> Any:

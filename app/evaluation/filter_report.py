@@ -44,9 +44,16 @@ def table_markdown(report: dict[str, Any], corrupt: str | None) -> str:
         "",
         head + " |",
         "|---|" + "---:|---|" * len(queries),
+        _fixes_row(report, queries),
         *_method_rows(report, queries, _figures),
     ]
     return "\n".join(lines) + "\n" + _intervals_markdown(report, queries)
+
+
+def _fixes_row(report: dict[str, Any], queries: list[str]) -> str:
+    """The raw fixes as a row: their mean error over the frames d_err scores."""
+    cells = (_num(report[q]["measurement"]["mean_error_m"], "{:.2f}") + " | " for q in queries)
+    return "| Raw fixes (mean error) | " + " | ".join(cells) + " |"
 
 
 def _figures(r: dict[str, Any]) -> str:

@@ -36,11 +36,12 @@ from app.domain.calibration.metrics import block_length, bootstrap_mean_ci
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.filters import (
     FILTER_PRESETS,
-    RESTART_AFTER,
     GaussianSumFilter,
     GsfConfig,
     SigmaPointFilter,
     SpfConfig,
+    paper_config,
+    product_config,
 )
 from app.domain.filters.credibility import belief_position, credible_level
 from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
@@ -107,11 +108,39 @@ class FilterRun:
         }
 
 
-def motion_preset(run: QueryRun) -> SpfConfig:
-    """car or pedestrian process noise, from the traversal's own typical speed."""
+def motion_preset_name(run: QueryRun) -> str:
+    """car or pedestrian, from the traversal's own typical speed."""
     dist = np.linalg.norm(np.diff(run.true_xy, axis=0), axis=1).sum()
     duration = float(run.timestamp[-1] - run.timestamp[0]) or 1.0
-    return FILTER_PRESETS["car" if dist / duration > 3.0 else "pedestrian"]
+    return "car" if dist / duration > 3.0 else "pedestrian"
+
+
+def motion_preset(run: QueryRun) -> SpfConfig:
+    """car or pedestrian process noise, from the traversal's own typical speed."""
+    return FILTER_PRESETS[motion_preset_name(run)]
+
+
+def filter_settings(
+    run: QueryRun, paper: bool, reject_outliers: bool | None, restart_after: int | None
+) -> SpfConfig:
+    """The run's preset with the paper's Table II settings (every fix fused) or the
+    product defaults a session gets (``filters.config.PRODUCT_DEFAULTS``); a given
+    ``reject_outliers`` / ``restart_after`` overrides either."""
+    name = motion_preset_name(run)
+    cfg = paper_config(name) if paper else product_config(name)
+    return replace(
+        cfg,
+        reject_outliers=cfg.reject_outliers if reject_outliers is None else reject_outliers,
+        restart_after=cfg.restart_after if restart_after is None else restart_after,
+    )
+
+
+def mode_error_model_config(config: ErrorModelConfig, paper: bool) -> ErrorModelConfig:
+    """The error models a mode fits: the paper's Gaussian R covers the wrong places (no
+    rate beside it); the product's is the right-place R with the wrong-place rate."""
+    if not paper:
+        return config
+    return replace(config, gaussian=replace(config.gaussian, separate_wrong_places=False))
 
 
 def run_filter(
@@ -255,15 +284,20 @@ def evaluate_filters(
     config: ErrorModelConfig | None = None,
     seed: int = 0,
     pair_stride: int = 1,
-    reject_outliers: bool = False,
-    restart_after: int = RESTART_AFTER,
+    reject_outliers: bool | None = None,
+    restart_after: int | None = None,
+    paper: bool = False,
 ) -> dict[str, Any]:
     """``credloc evaluate filters``: the four methods on each held-out query traversal.
 
-    ``reject_outliers`` turns on every filter's chi-square gate (fixes failing the NIS
-    test are not fused); off by default, as in the paper's Table II. ``restart_after``
-    K restarts a filter from the fix that makes K in a row fail the gate (the service's
-    default; 0 for the paper's filters, which never restart)."""
+    ``paper`` False (the default) runs what a session gets: the product defaults of the
+    run's motion preset (``filters.config.PRODUCT_DEFAULTS``: gate on, its restart) and
+    the Gaussian model's right-place R with the wrong-place probability beside it.
+    ``paper`` True runs the paper's Table II settings: every fix fused (the restart
+    on, ``RESTART_AFTER``) and an R that covers the wrong places. ``reject_outliers``
+    (the chi-square gate: fixes failing the NIS test are not fused) and
+    ``restart_after`` K (restart from the fix that makes K in a row fail the gate; 0:
+    never) override the mode's."""
     bundle = open_bundle(bundle_root, require=("features", "index"))
     unknown = [q for q in queries if q not in bundle.traversal_names()]
     if unknown:
@@ -272,15 +306,14 @@ def evaluate_filters(
     if len(database) < 2:
         raise ValueError("need at least two database traversals besides the queries")
     ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
-    config = config or ErrorModelConfig()
+    config = mode_error_model_config(config or ErrorModelConfig(), paper)
     models = fit_models(ws.pair_records(database, source=config.records), config, database)
     clf = fit_condition_classifier(bundle, database, ws.cache_dir)
     report: dict[str, Any] = {}
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
     for q in queries:
         run = ws_query_run(ws, q, database, _corruption(bundle, q, corrupt, seed))
-        spf_cfg = replace(motion_preset(run), reject_outliers=reject_outliers,
-                          restart_after=restart_after)  # fmt: skip
+        spf_cfg = filter_settings(run, paper, reject_outliers, restart_after)
         est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
         cov_c, mix_c = tune_constant_cov(ws, database, bundle.info(q).condition, spf_cfg)
         # (noise, GSF?, method): the four methods, then the two model methods with every
@@ -307,7 +340,9 @@ def evaluate_filters(
             }
             for r in runs
         }
-        report[q]["measurement"] = _measurement_stats(run)
+        report[q]["measurement"] = _measurement_stats(run, runs[0].started)
+        if not paper:
+            report[q]["settings"] = _settings_of(spf_cfg, motion_preset_name(run))
         tracks[q] = (run, runs)
     if out_dir is not None:
         from app.evaluation.filter_report import write_filter_artifacts
@@ -316,12 +351,19 @@ def evaluate_filters(
     return report
 
 
-def _measurement_stats(run: QueryRun) -> dict[str, Any]:
-    ok = run.ok
+def _settings_of(cfg: SpfConfig, preset: str) -> dict[str, Any]:
+    return {"mode": "product", "preset": preset, "gate_level": cfg.gate_level,
+            "reject_outliers": cfg.reject_outliers, "restart_after": cfg.restart_after}  # fmt: skip
+
+
+def _measurement_stats(run: QueryRun, scored: npt.NDArray[np.bool_]) -> dict[str, Any]:
+    """The fixes' own figures; ``mean_error_m`` over the fixes among the frames d_err
+    scores (``scored``: from the first fix on, so every fix)."""
+    ok = run.ok & scored
     err = np.linalg.norm(run.fix_xy[ok] - run.true_xy[ok], axis=1)
     return {
         "n_frames": int(len(ok)),
-        "fix_rate": float(ok.mean()),
+        "fix_rate": float(run.ok.mean()),
         "mean_error_m": float(err.mean()) if err.size else None,
         "corrupted_fraction": float(run.corrupted.mean()),
         "condition": run.query_condition,

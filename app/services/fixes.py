@@ -52,8 +52,10 @@ class Located:
                   "bin": self.gaussian.bin_index, "error_model_version": self.error_model_version}  # fmt: skip
         noise = self.gmm if kind == "gmm" and self.gmm is not None else self.gaussian
         rho = noise.persistent_fraction
-        return Measurement(timestamp, w.pose.xy, self.gaussian.as_gaussian(), mixture, source,
-                           persistent_fraction=rho)  # fmt: skip
+        g = self.gaussian  # R of the right-place errors, and the chance of a wrong place
+        return Measurement(timestamp, w.pose.xy, g.as_gaussian(), mixture, source,
+                           persistent_fraction=rho, wrong_place_prob=g.wrong_place_prob,
+                           wrong_place_cov=g.wrong_place_cov())  # fmt: skip
 
 
 class FixService:

@@ -19,7 +19,6 @@ import numpy as np
 from app.domain.errors import InvalidInput, SessionConflict
 from app.domain.filters import (
     FILTER_PRESETS,
-    RESTART_AFTER,
     GaussianSumFilter,
     GsfBelief,
     GsfConfig,
@@ -30,6 +29,7 @@ from app.domain.filters import (
     Update,
     filter_state_from_dict,
     filter_state_to_dict,
+    product_config,
 )
 from app.domain.filters.credibility import belief_position, credible_area
 from app.domain.filters.start import Anchor, motion_between, unknown_motion
@@ -43,11 +43,12 @@ AREA_SAMPLES = 4000
 
 @dataclass(frozen=True, slots=True)
 class SessionDefaults:
-    """Service-wide defaults a session may override at creation."""
+    """Service-wide defaults a session may override at creation; None takes the motion
+    preset's product default (``filters.config.PRODUCT_DEFAULTS``)."""
 
-    gate_level: float = 0.99
-    reject_outliers: bool = False
-    restart_after: int = RESTART_AFTER  # fixes in a row failing the gate before a restart
+    gate_level: float | None = None
+    reject_outliers: bool | None = None
+    restart_after: int | None = None  # fixes in a row failing the gate before a restart
     gsf_components: int = 2
     max_gap_s: float = 30.0  # after a longer gap without fixes the filter restarts
 
@@ -55,17 +56,18 @@ class SessionDefaults:
 def build_config(
     kind: str, options: dict[str, Any], defaults: SessionDefaults
 ) -> SpfConfig | GsfConfig:
-    """Filter configuration from a session's creation options."""
+    """Filter configuration from a session's creation options: the preset's product
+    defaults, then the service's defaults, then the session's own options."""
     preset = options.get("preset", "car")
     if preset not in FILTER_PRESETS:
         raise InvalidInput(
             f"unknown filter preset {preset!r}; choose from {sorted(FILTER_PRESETS)}"
         )
-    spf = replace(
-        FILTER_PRESETS[preset],
-        gate_level=float(options.get("chi2_level", defaults.gate_level)),
-        reject_outliers=bool(options.get("reject_outliers", defaults.reject_outliers)),
-        restart_after=int(options.get("restart_after", defaults.restart_after)),
+    spf = product_config(
+        preset,
+        gate_level=_given(options.get("chi2_level"), defaults.gate_level, float),
+        reject_outliers=_given(options.get("reject_outliers"), defaults.reject_outliers, bool),
+        restart_after=_given(options.get("restart_after"), defaults.restart_after, int),
     )
     if kind == "spf":
         return spf
@@ -74,6 +76,12 @@ def build_config(
             spf=spf, max_components=int(options.get("gsf_components", defaults.gsf_components))
         )
     raise InvalidInput(f"filter must be 'spf' or 'gsf', got {kind!r}")
+
+
+def _given(option: Any, default: Any, kind: type) -> Any:
+    """The session's option, else the service's default, else None (the preset's)."""
+    value = option if option is not None else default
+    return None if value is None else kind(value)
 
 
 class SessionService:

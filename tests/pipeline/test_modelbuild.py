@@ -106,19 +106,33 @@ def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path
     assert any(p.suffix == ".png" for p in out.rglob("*"))
     table = next(out.glob("*.md")).read_text()
     assert "95 % intervals: circular block bootstrap" in table
-    assert all(methods[name]["n_rejected"] == 0 for name in METHOD_NAMES)  # gate off
+    assert "| Raw fixes (mean error) | " in table
+    # the default is what a session gets: the motion preset's product defaults
+    settings = methods["settings"]
+    assert settings["mode"] == "product" and settings["preset"] in ("car", "pedestrian")
+    assert settings == {"mode": "product", "preset": settings["preset"],
+                        **_product(settings["preset"])}  # fmt: skip
 
 
-def test_evaluate_filters_can_gate_outliers(tiny: Path) -> None:
+def _product(preset: str) -> dict[str, object]:
+    from app.domain.filters import product_config
+
+    c = product_config(preset)
+    return {"gate_level": c.gate_level, "reject_outliers": c.reject_outliers,
+            "restart_after": c.restart_after}  # fmt: skip
+
+
+def test_evaluate_filters_paper_mode_fuses_every_fix(tiny: Path) -> None:
     from app.evaluation.filters import evaluate_filters
 
     query = open_bundle(tiny).traversal_names("query")[0]
-    off = evaluate_filters(tiny, [query])[query]
-    on = evaluate_filters(tiny, [query], reject_outliers=True)[query]
+    paper = evaluate_filters(tiny, [query], paper=True)[query]
+    gated = evaluate_filters(tiny, [query], paper=True, reject_outliers=True)[query]
+    assert "settings" not in paper  # the paper's output keeps today's keys only
     for name in METHOD_NAMES:
-        assert off[name]["n_rejected"] == 0
-        assert 0 <= on[name]["n_rejected"] < on["measurement"]["n_frames"]
-        assert on[name]["n_scored"] == off[name]["n_scored"]
+        assert paper[name]["n_rejected"] == 0
+        assert 0 <= gated[name]["n_rejected"] < gated["measurement"]["n_frames"]
+        assert gated[name]["n_scored"] == paper[name]["n_scored"]
 
 
 def test_evaluate_refuses_an_unknown_query_traversal(tiny: Path) -> None:

@@ -80,3 +80,59 @@ def test_long_gap_restarts_the_filter() -> None:
 def test_bad_options(kind: str, options: dict, match: str) -> None:
     with pytest.raises(InvalidInput, match=match):
         SessionService(MemorySessionStore()).create("car", kind, options)
+
+
+@pytest.mark.parametrize("preset", ["car", "pedestrian"])
+def test_sessions_default_to_the_presets_product_settings(preset: str) -> None:
+    from app.domain.filters import PRODUCT_DEFAULTS
+    from app.domain.filters.config import SpfConfig
+    from app.services.sessions import SessionDefaults, build_config
+
+    cfg = build_config("spf", {"preset": preset}, SessionDefaults())
+    assert isinstance(cfg, SpfConfig)
+    d = PRODUCT_DEFAULTS[preset]
+    assert (cfg.reject_outliers, cfg.restart_after, cfg.gate_level) == (
+        d.reject_outliers, d.restart_after, d.gate_level,
+    )  # fmt: skip
+    # the service's defaults, then the session's options, override the preset's
+    svc = SessionDefaults(reject_outliers=not d.reject_outliers, restart_after=7)
+    cfg = build_config("gsf", {"preset": preset, "restart_after": 4}, svc)
+    assert cfg.spf.reject_outliers is (not d.reject_outliers)  # type: ignore[union-attr]
+    assert cfg.spf.restart_after == 4  # type: ignore[union-attr]
+
+
+def _persistent(t: float, x: float, y: float = 0.0) -> Measurement:
+    err = Gaussian(np.zeros(2), np.diag([1.0, 0.5]))
+    return Measurement(t, np.array([x, y]), err, persistent_fraction=0.4,
+                       wrong_place_prob=0.05, wrong_place_cov=1e4 * np.eye(2))  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["spf", "gsf"])
+def test_the_reported_posterior_always_holds_the_persistent_part(kind: str) -> None:
+    """Start, update, a rejected fix, a no-fix frame and a restart all report the state's
+    position covariance plus the persistent 0.4 R of the latest fused fix."""
+    svc = SessionService(MemorySessionStore())
+    rec = svc.create("v", kind, {"reject_outliers": True, "restart_after": 3})
+    bias = 0.4 * np.diag([1.0, 0.5])
+    frames = [(k * 0.5, 5.0 * k, 0.0) for k in range(6)] + [
+        (3.0, 900.0, 700.0), (3.5, -800.0, 900.0), (4.0, 400.0, -600.0),  # rejected, restart
+    ]  # fmt: skip
+    for t, x, y in frames:
+        rec, out = svc.apply_fix(rec.id, _persistent(t, x, y), 0.0)
+        _check_holds_bias(svc, rec, out, bias)
+    assert out["restarted"] is True
+    rec, out = svc.apply_no_fix(rec.id, 5.0)
+    _check_holds_bias(svc, rec, out, bias)
+
+
+def _check_holds_bias(svc: SessionService, rec, out: dict, bias: np.ndarray) -> None:
+    from app.domain.filters import GsfBelief, filter_state_from_dict
+
+    _, belief = filter_state_from_dict(rec.state)
+    reported = np.asarray(out["posterior"]["position_covariance"])
+    if isinstance(belief, GsfBelief):  # what the filter propagates, without the bias
+        state = belief.mixture.moment_matched().cov[:2, :2]
+    else:
+        state = belief.state.cov[:2, :2]
+    np.testing.assert_allclose(belief.bias_cov, bias)
+    np.testing.assert_allclose(reported - state, bias, atol=1e-6)

@@ -32,7 +32,10 @@ from app.domain.types import FloatArray, Gaussian, GaussianMixture, Measurement
 FORMAT_NAME = "credloc.error_model"
 # 2: a GMM cell may end in the map's wrong-place floor (``floor_weight``), which a
 # reader of 1 would count in the cell's covariance; files of 1 read with no floor
-FORMAT_VERSION = 2
+# 3: a Gaussian cell's cov may be that of the right-place errors, with the wrong-place
+# rate beside it (``wrong_place_rate``), which a reader of 2 would ignore and so take
+# every fix as certain to be at the right place; files of 1-2 read with rate 0
+FORMAT_VERSION = 3
 
 # reserved group key of the model fitted on all of a traversal's records
 POOLED = "*"
@@ -115,6 +118,10 @@ class Uncertainty:
         (``persistence``); a filter carries that part instead of averaging it away
     floor_weight : > 0 when the mixture's last component is the map's wrong-place floor
         (``mixture_fit.with_floor``); ``covariance`` leaves it out
+    wrong_place_prob, wrong_place_var : the Gaussian model's probability that the fix
+        is a wrong place and the (isotropic) variance of such errors (m^2), beside a
+        ``covariance`` of the right-place errors (``wrong_place.py``); 0 when the model
+        has none (the covariance then covers them)
     """
 
     kind: str
@@ -133,6 +140,8 @@ class Uncertainty:
     radial_bounds: FloatArray | None = None
     persistent_fraction: float = 0.0
     floor_weight: float = 0.0
+    wrong_place_prob: float = 0.0
+    wrong_place_var: float = 0.0
 
     @property
     def insufficient(self) -> bool:
@@ -142,6 +151,11 @@ class Uncertainty:
     def as_gaussian(self) -> Gaussian:
         """The zero-mean Gaussian N(0, covariance) for an SPF update."""
         return Gaussian(np.zeros(2), self.covariance)
+
+    def wrong_place_cov(self) -> FloatArray | None:
+        """The wrong-place error covariance (2, 2), isotropic so in any frame; None when
+        the model carries no wrong-place probability."""
+        return None if self.wrong_place_prob <= 0.0 else self.wrong_place_var * np.eye(2)
 
     def core_mixture(self) -> GaussianMixture:
         """``mixture`` without the wrong-place floor (:func:`without_floor`), for
@@ -160,6 +174,8 @@ class Uncertainty:
             error=self.as_gaussian(),
             error_mixture=self.mixture,
             source={**self.provenance.as_dict(), "bin_edges": list(self.bin_edges), **source},
+            wrong_place_prob=self.wrong_place_prob,
+            wrong_place_cov=self.wrong_place_cov(),
         )
 
     def _level_index(self, level: float) -> int:

@@ -63,10 +63,10 @@ from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.gaussian import GaussianErrorModel, fit_gaussian_cells
 from app.domain.error_model.gmm import GmmErrorModel, fit_gmm_cells
 from app.domain.error_model.groups import group_labels
-from app.domain.error_model.mixture_fit import wrong_place_floors
 from app.domain.error_model.persistence import persistent_fraction
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
+from app.domain.error_model.wrong_place import far_radius, wrong_place_floors
 from app.domain.types import FloatArray
 
 __all__ = [
@@ -139,9 +139,15 @@ def pair_correlation(records: ErrorRecords, min_records: int = MIN_PAIR_RECORDS)
 
 
 def resolved(config: ErrorModelConfig, records: ErrorRecords) -> ErrorModelConfig:
-    """``config`` with its pair correlation estimated from ``records`` when unset."""
+    """``config`` with its pair correlation estimated from ``records`` when unset (from
+    the right-place records when the Gaussian model keeps wrong places apart: a share
+    of the noise's variance, which wrong places are not)."""
     if config.pair_correlation is not None:
         return config
+    if config.gaussian.separate_wrong_places:
+        ok = records.only_ok()
+        radius = far_radius(np.hypot(ok.err_ego[:, 0], ok.err_ego[:, 1]), config.gaussian.cov_floor)
+        records = ok.select(~_beyond(ok.err_ego, radius))
     return replace(config, pair_correlation=round(pair_correlation(records), 4))
 
 
@@ -182,12 +188,19 @@ def _cells(
     kappa: float,
     pairs: npt.NDArray[np.str_],
     rho: float,
+    fallback: dict[str, list[CellSample]] | None = None,
 ) -> dict[str, list[CellSample]]:
-    """Cells of one key: pooled plus one per group, each a list over bins."""
+    """Cells of one key: pooled plus one per group, each a list over bins; a bin with no
+    own record takes ``fallback``'s cells (the right-place cells of a bin whose every
+    own error is a wrong place take the bin's whole cells)."""
     out: dict[str, list[CellSample]] = {POOLED: [], **{g: [] for g in groups}}
     for b in range(n_bins):
         in_b = bins == b
         pooled = delta[own & in_b]
+        if fallback is not None and pooled.shape[0] == 0:
+            for g in out:
+                out[g].append(fallback[g][b])
+            continue
         out[POOLED].append(CellSample.unweighted(pooled))
         for g in groups:
             in_g = in_b & (labels == g)
@@ -244,16 +257,34 @@ def fit_traversal(
     binning = make_binning(ok.n_kpm[own], config.binning)
     labels = group_labels(ok, config.grouping)
     groups = [str(g) for g in np.unique(labels) if g] if config.grouping else []
-    cells = _cells(
-        ok.err_ego, binning.indices(ok.n_kpm), own, labels, groups, binning.n_bins,
-        config.shrinkage_strength, pair_ids(ok), config.pair_correlation,
-    )  # fmt: skip
+    cell_args = (config.shrinkage_strength, pair_ids(ok), config.pair_correlation)
+    bins = binning.indices(ok.n_kpm)
+    cells = _cells(ok.err_ego, bins, own, labels, groups, binning.n_bins, *cell_args)
     levels = np.asarray(config.levels)
+    # from every traversal's records: wrong places are too rare for one cell
+    g_floors = wrong_place_floors(ok.err_ego, bins, binning.n_bins, config.gaussian.cov_floor)
+    separate = config.gaussian.separate_wrong_places
+    noise = cells
+    if separate:  # R from the right-place records only: the same cells without the far ones
+        near = ~_beyond(ok.err_ego, g_floors[0].radius)
+        noise = _cells(ok.err_ego[near], bins[near], own[near], labels[near], groups,
+                       binning.n_bins, config.shrinkage_strength, cell_args[1][near],
+                       config.pair_correlation, fallback=cells)  # fmt: skip
     gaussian = GaussianErrorModel(
         key,
         binning,
         levels,
-        {g: fit_gaussian_cells(cs, levels, config.gaussian) for g, cs in cells.items()},
+        {
+            g: fit_gaussian_cells(
+                cs,
+                levels,
+                config.gaussian,
+                g_floors if separate else None,
+                config.shrinkage_strength,
+                noise[g],
+            )  # fmt: skip
+            for g, cs in cells.items()
+        },
     )
     gmm = None
     if config.gmm is not None:
@@ -269,11 +300,21 @@ def fit_traversal(
         }
         gmm = GmmErrorModel(key, binning, levels, gmm_cells)
     data = describe_records(records, key, config, binning)
+    # the share of R that persists, so of the right-place errors when R is theirs
+    far = _beyond(records.err_ego, g_floors[0].radius) if separate else None
     data["persistence"] = {  # about the centre each model's noise is taken about
-        "gaussian": persistent_fraction(records, key, fit_on=config.fit_on, center="zero"),
+        "gaussian": persistent_fraction(
+            records, key, fit_on=config.fit_on, center="zero", exclude=far
+        ),  # fmt: skip
         "gmm": persistent_fraction(records, key, fit_on=config.fit_on, center="mean"),
     }
     return TraversalErrorModel(key, gaussian, gmm, config, data, fitted_at)
+
+
+def _beyond(err: FloatArray, radius: float) -> npt.NDArray[np.bool_]:
+    """Rows (n,) whose error norm exceeds ``radius`` (no-fix rows, NaN, never do)."""
+    with np.errstate(invalid="ignore"):
+        return np.asarray(np.hypot(err[:, 0], err[:, 1]) > radius)
 
 
 def fit_error_models(

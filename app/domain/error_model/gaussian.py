@@ -15,12 +15,23 @@ Per (group, bin) cell:
   which a single far outlier can blow up by orders of magnitude) is kept as
   ``cov_second_moment`` for diagnostics. Mean zero: a bias shows up in Sigma rather
   than being subtracted, because filters take R as zero-mean noise.
+- ``wrong_place_rate`` (with ``separate_wrong_places``, the default): errors beyond
+  the map's wrong-place radius (``wrong_place.py``) are not noise around the right
+  place, so R is fitted and calibrated on the others, and the cell carries the
+  probability that a fix is a wrong place (its own share of far errors, shrunk toward
+  the map's rate for the bin, non-increasing in n_kpm) and their spread
+  ``wrong_place_var``. The sigma-point filter weighs each fix with both (a
+  two-component likelihood), so one wrong place among a bin's records no longer sets
+  the width of every fix in it. Without the option (files from before it, and the
+  paper's evaluation) R covers the wrong places as far as they are in the central
+  ``c_R`` mass and the rate is 0.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -54,17 +65,24 @@ from app.domain.error_model.bounds import (
     weighted_conformal_quantiles,
 )
 from app.domain.error_model.frames import cov_to_map, trusted_mixture
+from app.domain.error_model.wrong_place import (
+    WrongPlaceFloor,
+    cell_wrong_place_rate,
+    raised_non_increasing,
+)
 from app.domain.types import FloatArray
 
 
 @dataclass(frozen=True, slots=True)
 class GaussianConfig:
-    """cov_level: c_R at which R is calibrated; cov_floor: min eigenvalue of R (m^2)."""
+    """cov_level: c_R at which R is calibrated; cov_floor: min eigenvalue of R (m^2);
+    separate_wrong_places: R from the right-place errors, wrong-place rate beside it."""
 
     cov_level: float = 0.95
     cov_floor: float = 0.25
     trim_steps: int = 3
     ecdf_max_knots: int = 512
+    separate_wrong_places: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.cov_level < 1.0 or self.cov_floor <= 0.0:
@@ -76,11 +94,12 @@ class GaussianConfig:
             "cov_floor": self.cov_floor,
             "trim_steps": self.trim_steps,
             "ecdf_max_knots": self.ecdf_max_knots,
+            "separate_wrong_places": self.separate_wrong_places,
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GaussianConfig:
-        return cls(**d)
+        return cls(**{"separate_wrong_places": False, **d})  # files from before: R covers them
 
 
 # ---------------------------------------------------------------- covariance math
@@ -181,8 +200,16 @@ class GaussianBinModel:
     mass_at: FloatArray
     ecdf_radii: FloatArray
     ecdf_probs: FloatArray
+    wrong_place_rate: float = 0.0
+    wrong_place_var: float = 0.0
 
     def __post_init__(self) -> None:
+        rate, var = float(self.wrong_place_rate), float(self.wrong_place_var)
+        if not (0.0 <= rate < 1.0 and math.isfinite(var) and var >= 0.0):
+            raise ValueError(f"wrong_place_rate must lie in [0, 1) and wrong_place_var be "
+                             f">= 0, got {rate!r}, {var!r}")  # fmt: skip
+        object.__setattr__(self, "wrong_place_rate", rate)
+        object.__setattr__(self, "wrong_place_var", var)
         n_lv = np.asarray(self.bounds).shape[0]
         for name in ("raw_bounds", "bounds", "mass_below", "mass_at"):
             object.__setattr__(self, name, array_of(getattr(self, name), (n_lv,), name))
@@ -207,6 +234,8 @@ class GaussianBinModel:
             "mass_below": self.mass_below.tolist(),
             "mass_at": self.mass_at.tolist(),
             "ecdf": {"radii": self.ecdf_radii.tolist(), "probs": self.ecdf_probs.tolist()},
+            "wrong_place_rate": self.wrong_place_rate,
+            "wrong_place_var": self.wrong_place_var,
         }
 
     @classmethod
@@ -225,28 +254,77 @@ class GaussianBinModel:
             mass_at=np.asarray(d["mass_at"], dtype=float),
             ecdf_radii=np.asarray(d["ecdf"]["radii"], dtype=float),
             ecdf_probs=np.asarray(d["ecdf"]["probs"], dtype=float),
+            # files from before the option: R covers the wrong places, no rate beside it
+            wrong_place_rate=float(d.get("wrong_place_rate", 0.0)),
+            wrong_place_var=float(d.get("wrong_place_var", 0.0)),
         )
 
 
 def fit_gaussian_cells(
-    cells: Sequence[CellSample], levels: npt.ArrayLike, config: GaussianConfig
+    cells: Sequence[CellSample],
+    levels: npt.ArrayLike,
+    config: GaussianConfig,
+    floors: Sequence[WrongPlaceFloor] | None = None,
+    strength: float = 0.0,
+    noise: Sequence[CellSample] | None = None,
 ) -> tuple[GaussianBinModel, ...]:
-    """Fit the cells of one group, ordered by increasing n_kpm, with monotone bounds."""
+    """Fit the cells of one group, ordered by increasing n_kpm, with monotone bounds.
+
+    ``floors`` (per bin: the map's wrong-place rate, spread and radius) with
+    ``config.separate_wrong_places``: R from each cell's right-place errors (``noise``:
+    the cells built from the right-place records alone; default: each cell without its
+    errors beyond the radius) and the wrong-place rate beside it (``strength``
+    pseudo-records toward the map's rate), raised to be non-increasing in n_kpm like
+    the bounds.
+    """
     lv = check_levels(levels)
     raw = np.stack([weighted_conformal_quantiles(c.norms, c.weights, lv)[0] for c in cells])
     bounds, status = enforce_monotone_bounds(raw)
-    return tuple(_fit_cell(c, raw[i], bounds[i], status[i], config) for i, c in enumerate(cells))
+    separate = config.separate_wrong_places and floors is not None
+    if not separate:
+        return tuple(
+            _fit_cell(c, c, raw[i], bounds[i], status[i], config) for i, c in enumerate(cells)
+        )
+    assert floors is not None
+    splits = [right_place_split(c, floors[b], strength) for b, c in enumerate(cells)]
+    rates = raised_non_increasing([rate for _, rate in splits])
+    noise_cells = [near for near, _ in splits] if noise is None else list(noise)
+    return tuple(
+        replace(
+            _fit_cell(c, noise_cells[i], raw[i], bounds[i], status[i], config),
+            wrong_place_rate=float(rates[i]),
+            wrong_place_var=float(floors[i].cov[0, 0]),
+        )
+        for i, c in enumerate(cells)
+    )
+
+
+def right_place_split(
+    cell: CellSample, floor: WrongPlaceFloor, strength: float
+) -> tuple[CellSample, float]:
+    """The cell's right-place errors (within ``floor.radius``; the whole cell when every
+    error is beyond it) and its wrong-place rate (``wrong_place.cell_wrong_place_rate``)."""
+    far = cell.norms > floor.radius
+    far_weight = float(cell.weights[far].sum())
+    rate = cell_wrong_place_rate(far_weight, cell.n_effective, floor.rate, strength)
+    if not far.any() or far.all():
+        return cell, rate
+    near = ~far
+    return CellSample(cell.delta[near], cell.weights[near], cell.n_own, cell.shrinkage), rate
 
 
 def _fit_cell(
     cell: CellSample,
+    noise: CellSample,
     raw: FloatArray,
     bounds: FloatArray,
     status: npt.NDArray[np.int8],
     config: GaussianConfig,
 ) -> GaussianBinModel:
+    """One cell: R calibrated on ``noise`` (the cell, or its right-place part), bounds
+    and ECDF on the whole ``cell``."""
     cov, ok = calibrated_covariance(
-        cell.delta, cell.weights, config.cov_level, config.cov_floor, config.trim_steps
+        noise.delta, noise.weights, config.cov_level, config.cov_floor, config.trim_steps
     )
     below, at = ecdf_masses(cell.norms, cell.weights, bounds)
     radii, probs = compress_ecdf(cell.norms, cell.weights, config.ecdf_max_knots)
@@ -334,6 +412,8 @@ class GaussianErrorModel(ErrorModel):
             prob_within=None
             if radius is None
             else ecdf_at(cell.ecdf_radii, cell.ecdf_probs, radius),
+            wrong_place_prob=cell.wrong_place_rate,
+            wrong_place_var=cell.wrong_place_var,
         )
 
     def to_dict(self) -> dict[str, Any]:

@@ -29,6 +29,10 @@ from app.domain.error_model.gaussian import (
     second_moment,
     trimmed_shape,
 )
+from app.domain.error_model.wrong_place import (  # noqa: F401  (re-exported)
+    WrongPlaceFloor,
+    wrong_place_floors,
+)
 from app.domain.types import FloatArray, GaussianMixture
 
 
@@ -203,51 +207,6 @@ def mixture_second_moment(mixture: GaussianMixture) -> FloatArray:
 
 
 # ---------------------------------------------------------------- the wrong-place floor
-
-FAR_FACTOR = 10.0  # an error beyond 10x the map's median error is a wrong place
-
-
-@dataclass(frozen=True, slots=True)
-class WrongPlaceFloor:
-    """The map-wide chance that a fix in one n_kpm bin is a wrong place, and its spread.
-
-    ``rate`` is the Jeffreys estimate ``(n_far + 1/2) / (n + 1)`` over every traversal's
-    records in the bin, made non-increasing in n_kpm (a fix with more verified matches
-    is never likelier to be a wrong place); ``cov`` the zero-mean second moment of all
-    far errors of the map (isotropic).
-    """
-
-    rate: float
-    cov: FloatArray
-
-
-def wrong_place_floors(
-    err: FloatArray, bins: npt.NDArray[np.intp], n_bins: int, floor: float
-) -> list[WrongPlaceFloor]:
-    """Per bin floors from every record's error (n, 2) and bin index (n,).
-
-    Far = beyond ``FAR_FACTOR`` times the median error norm (at least 10 x sqrt(floor));
-    with no far error anywhere the spread is that radius times 10.
-    """
-    norms = np.hypot(err[:, 0], err[:, 1])
-    radius = max(FAR_FACTOR * float(np.median(norms)) if norms.size else 0.0, 10.0 * np.sqrt(floor))
-    far = norms > radius
-    spread = float(np.mean(norms[far] ** 2)) / 2.0 if far.any() else (10.0 * radius) ** 2
-    n = np.bincount(bins, minlength=n_bins).astype(float)
-    k = np.bincount(bins[far], minlength=n_bins).astype(float)
-    rate = _raised_non_increasing((k + 0.5) / (n + 1.0))
-    cov = max(spread, floor) * np.eye(2)
-    return [WrongPlaceFloor(float(r), cov) for r in rate]
-
-
-def _raised_non_increasing(values: FloatArray) -> FloatArray:
-    """Non-increasing in the bin index by raising only: ``v_i <- max_{j >= i} v_j``.
-
-    The same rule as the bounds (``bounds.enforce_monotone_bounds``): a bin's rate is
-    never lowered toward its neighbours, as pooling adjacent violators would do, so a
-    bin whose own records saw wrong places keeps at least their rate.
-    """
-    return np.maximum.accumulate(np.asarray(values, dtype=np.float64)[::-1])[::-1]
 
 
 def with_floor(

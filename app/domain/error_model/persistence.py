@@ -34,6 +34,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from app.domain.error_model.records import ErrorRecords
 
@@ -50,20 +51,24 @@ def persistent_fraction(
     min_pairs: int = MIN_PAIRS,
     fit_on: str = "db",
     center: str = "mean",
+    exclude: npt.NDArray[np.bool_] | None = None,
 ) -> dict[str, Any]:
     """Persistent share of ``traversal``'s fix-error variance (see module docstring).
 
     ``fit_on`` "db": the fixes ``traversal`` won as the map; "query": the fixes of
     ``traversal`` as the query (the paper's literal reading). ``center``: "zero" for a
     zero-mean noise model (the Gaussian's R), "mean" for one that subtracts the mean
-    (the GMM). Returns ``{"fraction", "per_lag", "n_pairs", "lags", "center",
-    "status"}``; the fraction is 0 when fewer than ``min_pairs`` lag pairs exist
-    (``"status": "insufficient"``).
+    (the GMM). ``exclude`` (n,) leaves rows out like no-fix rows (the wrong places,
+    for a model whose noise is that of the right places). Returns ``{"fraction",
+    "per_lag", "n_pairs", "lags", "center", "status"}``; the fraction is 0 when fewer
+    than ``min_pairs`` lag pairs exist (``"status": "insufficient"``).
     """
     if center not in CENTERS:
         raise ValueError(f"center must be one of {CENTERS}, got {center!r}")
     own = records.db_traversal if fit_on == "db" else records.query_traversal
     ok = (own == traversal) & (records.status == "ok")
+    if exclude is not None:
+        ok &= ~exclude
     out: dict[str, Any] = {
         "lags": [int(k) for k in lags], "per_lag": {}, "n_pairs": 0, "center": center
     }  # fmt: skip

@@ -8,11 +8,15 @@ only orchestrate them and turn immutable beliefs into new beliefs plus an ``Upda
 from app.domain.filters.base import Filter
 from app.domain.filters.config import (
     FILTER_PRESETS,
+    PRODUCT_DEFAULTS,
     RESTART_AFTER,
     FilterStateError,
     GsfConfig,
     InitialPrior,
+    ProductDefaults,
     SpfConfig,
+    paper_config,
+    product_config,
 )
 from app.domain.filters.gsf import GaussianSumFilter
 from app.domain.filters.motion import PROCESS_NOISE_PRESETS, Odometry, ProcessNoise
@@ -29,6 +33,7 @@ from app.domain.filters.state import (
 
 __all__ = [
     "FILTER_PRESETS",
+    "PRODUCT_DEFAULTS",
     "RESTART_AFTER",
     "FORMAT_VERSION",
     "PROCESS_NOISE_PRESETS",
@@ -40,6 +45,7 @@ __all__ = [
     "InitialPrior",
     "Odometry",
     "OutOfOrderMeasurement",
+    "ProductDefaults",
     "ProcessNoise",
     "SigmaPointFilter",
     "SpfBelief",
@@ -47,4 +53,6 @@ __all__ = [
     "Update",
     "filter_state_from_dict",
     "filter_state_to_dict",
+    "paper_config",
+    "product_config",
 ]

@@ -7,7 +7,7 @@ through a JSON-compatible dict (``to_dict`` / ``from_dict``) next to the belief.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from app.domain.errors import CredlocError
@@ -172,3 +172,49 @@ FILTER_PRESETS: dict[str, SpfConfig] = {
         max_yaw_rate=3.0,  # turning on the spot in about a second
     ),
 }
+
+
+@dataclass(frozen=True, slots=True)
+class ProductDefaults:
+    """What a session of a motion preset runs with unless its options say otherwise.
+
+    The paper's Table II fuses every fix (``FILTER_PRESETS`` with ``restart_after``
+    = ``RESTART_AFTER``: what ``credloc evaluate filters --paper`` runs). A session
+    serves a vehicle that wants a better position than single fixes give, so its
+    filter keeps fixes that fail the chi-square gate out (``reject_outliers``) and
+    takes the track as lost after ``restart_after`` of them in a row. Both were chosen
+    by cross-validation over held-out traversals (docs/filters.md, "Product
+    defaults"); a fix's wrong-place probability is always used when the error model
+    gives one (the two-component likelihood, ``filters/spf.py``).
+    """
+
+    reject_outliers: bool
+    restart_after: int
+    gate_level: float = 0.99
+
+
+PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
+    "car": ProductDefaults(reject_outliers=True, restart_after=RESTART_AFTER),
+    "pedestrian": ProductDefaults(reject_outliers=True, restart_after=RESTART_AFTER),
+}
+
+
+def product_config(
+    preset: str,
+    gate_level: float | None = None,
+    reject_outliers: bool | None = None,
+    restart_after: int | None = None,
+) -> SpfConfig:
+    """The preset's SPF settings with its product defaults; a given value overrides."""
+    d = PRODUCT_DEFAULTS[preset]
+    return replace(
+        FILTER_PRESETS[preset],
+        gate_level=d.gate_level if gate_level is None else gate_level,
+        reject_outliers=d.reject_outliers if reject_outliers is None else reject_outliers,
+        restart_after=d.restart_after if restart_after is None else restart_after,
+    )
+
+
+def paper_config(preset: str) -> SpfConfig:
+    """The paper's Table II settings for a preset: every fix fused, the restart on."""
+    return replace(FILTER_PRESETS[preset], reject_outliers=False, restart_after=RESTART_AFTER)

@@ -168,10 +168,17 @@ class GaussianSumFilter:
 
 
 def error_mixture_of(measurement: Measurement) -> GaussianMixture:
-    """The fix's error mixture, or its single Gaussian error as a one-component mixture."""
+    """The fix's error mixture, or its Gaussian error as a mixture: one component, or
+    with a ``wrong_place_prob`` epsilon > 0 ``(1 - eps) N(error) + eps N(0, R_wp)``
+    (the same two-component likelihood the SPF uses)."""
     if measurement.error_mixture is not None:
         return measurement.error_mixture
-    return GaussianMixture.single(measurement.error)
+    eps, R_wp = measurement.wrong_place_prob, measurement.wrong_place_cov
+    if eps <= 0.0 or R_wp is None:
+        return GaussianMixture.single(measurement.error)
+    e = measurement.error
+    return GaussianMixture(np.array([1.0 - eps, eps]), np.stack([e.mean, np.zeros(2)]),
+                           np.stack([e.cov, R_wp]))  # fmt: skip
 
 
 def _log_sum_exp(a: FloatArray) -> float:

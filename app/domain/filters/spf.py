@@ -33,6 +33,7 @@ from app.domain.filters.motion import (
     state_mean,
     state_residual,
 )
+from app.domain.filters.reduction import moment_match
 from app.domain.filters.start import StartMotion
 from app.domain.filters.state import OutOfOrderMeasurement, SpfBelief, Update
 from app.domain.types import FloatArray, Gaussian, Measurement, wrap_angle
@@ -193,12 +194,28 @@ class SigmaPointFilter:
 
     def update(self, belief: SpfBelief, measurement: Measurement) -> Update:
         """Predict to the fix's time, then correct with z = position - error.mean and R the
-        white part of error.cov; the persistent part becomes the posterior's bias_cov."""
+        white part of error.cov; the persistent part becomes the posterior's bias_cov.
+
+        A fix with ``wrong_place_prob`` epsilon > 0 has a two-component likelihood,
+        ``(1 - eps) N(z; h(x), R) + eps N(z; h(x), R_wp)``: the posterior is the moment
+        match of the two corrections weighted by how well each explains z
+        (:func:`two_component_posterior`), so a fix the right-place noise cannot explain
+        moves the state as little as a wrong place would. The gate tests the
+        right-place innovation.
+        """
         prior = self.predict(belief, measurement.timestamp)
         white = measurement.white()
         z = white.position - white.error.mean
-        c = self.correct(prior.state.mean, prior.state.cov, z[None], white.error.cov[None])
-        return self._record(prior, c, measurement.source, measurement.persistent_cov(), measurement)
+        x, P = prior.state.mean, prior.state.cov
+        eps, R_wp = white.wrong_place_prob, white.wrong_place_cov
+        if eps <= 0.0 or R_wp is None:
+            c = self.correct(x, P, z[None], white.error.cov[None])
+            return self._record(prior, c, measurement.source, measurement.persistent_cov(),
+                                measurement)  # fmt: skip
+        both = self.correct(x, P, np.stack([z, z]), np.stack([white.error.cov, R_wp]))
+        c, p_wrong = two_component_posterior(both, eps)
+        return self._record(prior, c, measurement.source, measurement.persistent_cov(),
+                            measurement, p_wrong)  # fmt: skip
 
     def update_odometry(self, belief: SpfBelief, odometry: Odometry) -> Update:
         """Predict to the reading's time, then correct with measured speed / yaw rate."""
@@ -216,6 +233,7 @@ class SigmaPointFilter:
         source: dict[str, Any],
         bias_cov: FloatArray | None,
         fix: Measurement | None,
+        wrong_place_prob: float = 0.0,
     ) -> Update:
         """The Update of one correction; ``fix`` None (odometry) or a vague fix never
         counts toward or triggers a restart."""
@@ -244,6 +262,7 @@ class SigmaPointFilter:
             source=dict(source),
             log_likelihood=float(c.log_likelihood[0]),
             restarted=g.restart,
+            wrong_place_prob=wrong_place_prob,
         )
 
     # ---- raw moments (shared with the Gaussian-sum filter) -----------------------
@@ -321,6 +340,27 @@ class SigmaPointFilter:
             means[:, YAW_RATE] = np.clip(means[:, YAW_RATE], -bound, bound)
         nis, log_likelihood = innovation_stats(ys, Ss)
         return Correction(means, covs, ys, Ss, nis, log_likelihood)
+
+
+def two_component_posterior(both: Correction, eps: float) -> tuple[Correction, float]:
+    """One correction from the right-place (row 0) and wrong-place (row 1) corrections
+    of a two-component likelihood with wrong-place prior ``eps``.
+
+    The component weights are ``(1 - eps) N(y_0; 0, S_0)`` and ``eps N(y_1; 0, S_1)``
+    normalised (log space); the state is their moment match (heading wrapped), which
+    is the exact posterior's mean and covariance up to the unscented approximation of
+    each term. Innovation, S and NIS stay the right-place ones (what the gate tests);
+    the log-likelihood is the mixture's. Returns the correction and the posterior
+    probability of a wrong place.
+    """
+    log_w = np.log([1.0 - eps, eps]) + both.log_likelihood
+    top = float(np.max(log_w))
+    log_evidence = top + float(np.log(np.sum(np.exp(log_w - top))))
+    w = np.exp(log_w - log_evidence)
+    x, P = moment_match(w, both.means, both.covs, state_residual, state_mean)
+    c = Correction(x[None], P[None], both.innovations[:1], both.S[:1], both.nis[:1],
+                   np.array([log_evidence]))  # fmt: skip
+    return c, float(w[1])
 
 
 def start_heading(measurement: Measurement, heading: float | None) -> float:

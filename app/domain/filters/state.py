@@ -147,6 +147,8 @@ class Update:
     source : the measurement's provenance dict (error model, traversal, bin, ...)
     log_likelihood : log p(z | z_1..k-1) under the filter's predictive density
     pair_nis : (J * L,) NIS of each (state mixand, measurement component) pair, GSF only
+    wrong_place_prob : posterior probability that the fix was a wrong place (an SPF fix
+        with a ``wrong_place_prob`` prior; 0 otherwise)
     """
 
     posterior: Belief
@@ -161,6 +163,7 @@ class Update:
     log_likelihood: float = float("nan")
     pair_nis: FloatArray | None = None
     restarted: bool = False
+    wrong_place_prob: float = 0.0
 
 
 def filter_state_to_dict(config: SpfConfig | GsfConfig, belief: Belief) -> dict[str, Any]:

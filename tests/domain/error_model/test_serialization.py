@@ -165,3 +165,31 @@ def test_a_file_of_format_1_reads_without_the_wrong_place_floor(
     assert back.config.gmm is not None and back.config.gmm.wrong_place_floor is False
     assert back.gmm is not None
     assert all(c.floor_weight == 0.0 for cs in back.gmm.cells.values() for c in cs)
+
+
+def test_a_file_of_format_2_reads_without_the_wrong_place_rate(
+    model: TraversalErrorModel,
+) -> None:
+    d = json.loads(model.to_json())
+    cells = [c for cs in d["gaussian"]["groups"].values() for c in cs]
+    assert all(c["wrong_place_rate"] > 0 for c in cells)  # this fit separates them
+
+    def as_format_2(node: Any) -> None:  # what a credloc of format 2 wrote
+        if isinstance(node, dict):
+            if "format_version" in node:
+                node["format_version"] = 2
+            node.pop("wrong_place_rate", None)
+            node.pop("wrong_place_var", None)
+            for v in node.values():
+                as_format_2(v)
+        elif isinstance(node, list):
+            for v in node:
+                as_format_2(v)
+
+    old = copy.deepcopy(d)
+    as_format_2(old)
+    old["config"]["gaussian"].pop("separate_wrong_places")
+    back = TraversalErrorModel.from_json(json.dumps(old))
+    assert back.config.gaussian.separate_wrong_places is False
+    u = back.gaussian.predict(100, 0.0)
+    assert u.wrong_place_prob == 0.0 and u.wrong_place_cov() is None
