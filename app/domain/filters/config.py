@@ -178,14 +178,15 @@ FILTER_PRESETS: dict[str, SpfConfig] = {
 class ProductDefaults:
     """What a session of a motion preset runs with unless its options say otherwise.
 
-    The paper's Table II fuses every fix (``FILTER_PRESETS`` with ``restart_after``
-    = ``RESTART_AFTER``: what ``credloc evaluate filters --paper`` runs). A session
-    serves a vehicle that wants a better position than single fixes give, so its
-    filter keeps fixes that fail the chi-square gate out (``reject_outliers``) and
-    takes the track as lost after ``restart_after`` of them in a row. Both were chosen
-    by cross-validation over held-out traversals (docs/filters.md, "Product
-    defaults"); a fix's wrong-place probability is always used when the error model
-    gives one (the two-component likelihood, ``filters/spf.py``).
+    The paper's Table II fuses every fix (``FILTER_PRESETS`` with ``restart_after`` =
+    ``RESTART_AFTER``: what ``credloc evaluate filters --paper`` runs). A session
+    serves a vehicle that wants a better position than single fixes give: a fix's
+    wrong-place probability is always used when its error model gives one (the SPF's
+    two-component likelihood, ``filters/spf.py``; the GMM's wrong-place component in a
+    GSF), ``reject_outliers`` keeps fixes failing the chi-square gate out, and
+    ``restart_after`` fixes in a row failing it take the track as lost. The values are
+    chosen by cross-validation over held-out traversals (docs/filters.md, "Product
+    defaults").
     """
 
     reject_outliers: bool
@@ -194,8 +195,8 @@ class ProductDefaults:
 
 
 PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
-    "car": ProductDefaults(reject_outliers=True, restart_after=RESTART_AFTER),
-    "pedestrian": ProductDefaults(reject_outliers=True, restart_after=RESTART_AFTER),
+    "car": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER),
+    "pedestrian": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER),
 }
 
 

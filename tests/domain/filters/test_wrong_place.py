@@ -82,3 +82,66 @@ def test_a_wrong_place_probability_outside_0_1_is_refused(eps: float) -> None:
 def test_a_wrong_place_probability_needs_its_spread() -> None:
     with pytest.raises(ValueError, match="wrong_place_cov"):
         Measurement(0.0, np.zeros(2), Gaussian(np.zeros(2), R), wrong_place_prob=0.1)
+
+
+# ---------------------------------------------------------------- a stream with wrong places
+
+
+def _truth(rng: np.random.Generator, n: int, dt: float) -> np.ndarray:
+    """A car at 5-15 m/s whose turn rate wanders within +-0.5 rad/s: (n, 5) states."""
+    from app.domain.filters.motion import ctrv_transition
+
+    x = np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi), 10.0, 0.0])
+    out = [x.copy()]
+    for _ in range(n - 1):
+        x = ctrv_transition(x, dt)
+        x[4] = np.clip(0.8 * x[4] + rng.normal(0.0, 0.08), -0.5, 0.5)
+        x[3] = np.clip(x[3] + rng.normal(0.0, 0.3), 5.0, 15.0)
+        out.append(x.copy())
+    return np.array(out)
+
+
+def _mean_errors(rng: np.random.Generator, kind: str, n: int = 60, dt: float = 0.5):
+    """Mean position error of the product filter fed every fix (10 % of them 20-60 m
+    away, told eps = 0.1), and of the same filter fed only the right-place ones."""
+    from app.domain.filters import GaussianSumFilter, GsfConfig, product_config
+    from app.domain.types import GaussianMixture
+
+    cfg = product_config("car")
+    truth = _truth(rng, n, dt)
+    wrong = rng.uniform(size=n) < 0.1
+    wrong[0] = False
+    xy = truth[:, :2] + rng.multivariate_normal([0.0, 0.0], R, n)
+    ang, dist = rng.uniform(0, 2 * np.pi, n), rng.uniform(20.0, 60.0, n)
+    off = dist[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    xy[wrong] = truth[wrong, :2] + off[wrong]
+    mix = GaussianMixture(np.array([0.9, 0.1]), np.zeros((2, 2)), np.stack([R, R_WP]))
+
+    def feed(everything: bool) -> float:
+        flt = SigmaPointFilter(cfg) if kind == "spf" else GaussianSumFilter(GsfConfig(spf=cfg))
+        belief, errors = None, []
+        for k in range(n):
+            if wrong[k] and not everything:
+                belief = flt.predict(belief, k * dt)  # the right-place stream: no fix here
+            else:
+                m = fix(k * dt, xy[k], eps=0.1 if everything else 0.0)
+                if everything and kind == "gsf":  # as the GMM with its wrong-place floor
+                    m = Measurement(k * dt, xy[k], Gaussian(np.zeros(2), R), mix)
+                belief = (flt.initialize(m, truth[0, 2]) if belief is None
+                          else flt.update(belief, m).posterior)  # fmt: skip
+            errors.append(np.linalg.norm(belief.summary().mean[:2] - truth[k, :2]))
+        return float(np.mean(errors[1:]))
+
+    return feed(True), feed(False)
+
+
+@pytest.mark.parametrize("kind", ["spf", "gsf"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ten_percent_wrong_places_cost_the_product_filter_under_a_fifth(
+    kind: str, seed: int
+) -> None:
+    """Over 8 drives of 30 s (2 Hz fixes), the product filter fed every fix stays within
+    1.2x of the same filter fed only the right-place fixes (MEASURED)."""
+    rng = np.random.default_rng(seed)
+    pairs = np.array([_mean_errors(rng, kind) for _ in range(8)])
+    assert pairs[:, 0].sum() <= 1.2 * pairs[:, 1].sum()
