@@ -62,8 +62,21 @@ METHODS = ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf")
 # paper's filters, kept beside the defaults to show what the persistent error does
 INDEPENDENT = ("gaussian+spf:independent", "gmm+gsf:independent")
 SCALE_GRID = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
-# frame index -> (error Gaussian, error mixture or None, persistent fraction)
-NoiseFn = Callable[[int], tuple[Gaussian, GaussianMixture | None, float]]
+
+
+@dataclass(frozen=True)
+class FixNoise:
+    """One fix's error model as a filter takes it (``Measurement``'s noise fields)."""
+
+    error: Gaussian
+    mixture: GaussianMixture | None = None
+    persistent_fraction: float = 0.0
+    wrong_place_prob: float = 0.0
+    wrong_place_cov: npt.NDArray[np.float64] | None = None
+
+
+# frame index -> that frame's fix noise
+NoiseFn = Callable[[int], FixNoise]
 
 
 @dataclass(frozen=True)
@@ -89,6 +102,18 @@ class FilterRun:
     def credibility(self) -> dict[str, float | None]:
         lv = self.level_of_truth[self.started]
         return {str(c): float(np.mean(lv <= c)) if lv.size else None for c in LEVELS}
+
+    def summary(self, truth: npt.NDArray[np.float64], block: int) -> dict[str, Any]:
+        """The JSON entry of one method: d_err, credibility, their intervals, counts."""
+        return {
+            "d_err_m": self.d_err(truth),
+            "credibility": self.credibility(),
+            **self.intervals(truth, block),
+            "bootstrap_block": block,
+            "n_scored": int(self.started.sum()),
+            "n_rejected": self.n_rejected,
+            "n_restarts": self.n_restarts,
+        }
 
     def intervals(self, truth: npt.NDArray[np.float64], block: int) -> dict[str, Any]:
         """95 % circular-block-bootstrap intervals of d_err and the credibility (runs of
@@ -164,9 +189,12 @@ def run_filter(
     for i in range(n):
         t = float(run.timestamp[i])
         if run.ok[i]:
-            err, mix, rho = noise(i)
-            m = Measurement(t, run.fix_xy[i], err, mix if gsf else None, persistent_fraction=rho,
-                            heading=float(run.match_heading[i]))  # fmt: skip
+            f = noise(i)
+            m = Measurement(t, run.fix_xy[i], f.error, f.mixture if gsf else None,
+                            persistent_fraction=f.persistent_fraction,
+                            heading=float(run.match_heading[i]),
+                            wrong_place_prob=f.wrong_place_prob,
+                            wrong_place_cov=f.wrong_place_cov)  # fmt: skip
             if belief is None:
                 belief = flt.initialize(m)
             else:
@@ -220,14 +248,14 @@ def constant_noise(
 ) -> NoiseFn:
     """Constant ego-frame noise rotated by each fix's matched heading."""
 
-    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None, float]:
+    def noise(i: int) -> FixNoise:
         R = rotation(float(run.match_heading[i]))
         g = Gaussian(np.zeros(2), R @ cov_ego @ R.T)
         if mix_ego is None:
-            return g, None, 0.0
+            return FixNoise(g)
         means = mix_ego.means @ R.T
         covs = np.einsum("ij,kjl,ml->kim", R, mix_ego.covs, R)
-        return g, GaussianMixture(mix_ego.weights, means, covs), 0.0
+        return FixNoise(g, GaussianMixture(mix_ego.weights, means, covs))
 
     return noise
 
@@ -264,16 +292,88 @@ def model_noise(
     kind: str,
     persistent: bool = True,
 ) -> NoiseFn:
-    """Each fix's error from its matched traversal's model; ``persistent`` False drops
-    the persistent fraction (every fix independent, as in the paper)."""
+    """Each fix's error from its matched traversal's model (the Gaussian's wrong-place
+    probability with it); ``persistent`` False drops the persistent fraction (every fix
+    independent, as in the paper)."""
 
-    def noise(i: int) -> tuple[Gaussian, GaussianMixture | None, float]:
+    def noise(i: int) -> FixNoise:
         model = models[str(run.match_traversal[i])]
         u = model.predict(int(run.n_kpm[i]), float(run.match_heading[i]), kind=kind,
                           group=model.group_for(conditions[i]))  # fmt: skip
-        return u.as_gaussian(), u.mixture, u.persistent_fraction if persistent else 0.0
+        return FixNoise(u.as_gaussian(), u.mixture, u.persistent_fraction if persistent else 0.0,
+                        u.wrong_place_prob, u.wrong_place_cov())  # fmt: skip
 
     return noise
+
+
+@dataclass
+class FilterEvaluation:
+    """What the evaluation of one bundle shares across its held-out queries: the
+    workspace (caches), the database, the error models fitted on it in the mode's
+    configuration, and the condition classifier."""
+
+    bundle: Any
+    ws: Workspace
+    database: list[str]
+    models: dict[str, Any]
+    clf: Any
+
+    @classmethod
+    def open(
+        cls,
+        bundle_root: Path,
+        queries: Sequence[str],
+        paper: bool = False,
+        config: ErrorModelConfig | None = None,
+        pair_stride: int = 1,
+    ) -> FilterEvaluation:
+        bundle = open_bundle(bundle_root, require=("features", "index"))
+        unknown = [q for q in queries if q not in bundle.traversal_names()]
+        if unknown:
+            raise KeyError(
+                f"unknown query traversals {unknown}; bundle has {bundle.traversal_names()}"
+            )
+        database = [t for t in bundle.traversal_names("database") if t not in queries]
+        if len(database) < 2:
+            raise ValueError("need at least two database traversals besides the queries")
+        ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
+        config = mode_error_model_config(config or ErrorModelConfig(), paper)
+        models = fit_models(ws.pair_records(database, source=config.records), config, database)
+        clf = fit_condition_classifier(bundle, database, ws.cache_dir)
+        return cls(bundle, ws, database, models, clf)
+
+    def query(self, q: str, corrupt: Any = None) -> tuple[QueryRun, Sequence[str | None]]:
+        """The held-out query's run (cached) and its per-frame estimated conditions."""
+        run = ws_query_run(self.ws, q, self.database, corrupt)
+        return run, self.clf.predict(condition_statistics(self.bundle, q, self.ws.cache_dir))
+
+    def specs(
+        self,
+        q: str,
+        run: QueryRun,
+        est: Sequence[str | None],
+        spf_cfg: SpfConfig,
+        methods: Sequence[str] = (*METHODS, *INDEPENDENT),
+    ) -> list[tuple[NoiseFn, bool, str]]:
+        """(noise, GSF?, method) for each of ``methods``: the four methods, then the two
+        model methods with every fix independent (the paper's filters). The baselines'
+        constant noise is tuned with ``spf_cfg`` (the same mode)."""
+        cov_c: npt.NDArray[np.float64] | None = None
+        mix_c: GaussianMixture | None = None
+        if any(m.startswith("baseline") for m in methods):
+            condition = self.bundle.info(q).condition
+            cov_c, mix_c = tune_constant_cov(self.ws, self.database, condition, spf_cfg)
+        out: list[tuple[NoiseFn, bool, str]] = []
+        for m in methods:
+            gsf = m.startswith(("baseline+gsf", "gmm+gsf"))
+            if m.startswith("baseline"):
+                assert cov_c is not None
+                noise = constant_noise(run, cov_c, mix_c if gsf else None)
+            else:
+                kind = "gmm" if gsf else "gaussian"
+                noise = model_noise(run, self.models, est, kind, not m.endswith(":independent"))
+            out.append((noise, gsf, m))
+        return out
 
 
 def evaluate_filters(
@@ -298,48 +398,16 @@ def evaluate_filters(
     (the chi-square gate: fixes failing the NIS test are not fused) and
     ``restart_after`` K (restart from the fix that makes K in a row fail the gate; 0:
     never) override the mode's."""
-    bundle = open_bundle(bundle_root, require=("features", "index"))
-    unknown = [q for q in queries if q not in bundle.traversal_names()]
-    if unknown:
-        raise KeyError(f"unknown query traversals {unknown}; bundle has {bundle.traversal_names()}")
-    database = [t for t in bundle.traversal_names("database") if t not in queries]
-    if len(database) < 2:
-        raise ValueError("need at least two database traversals besides the queries")
-    ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
-    config = mode_error_model_config(config or ErrorModelConfig(), paper)
-    models = fit_models(ws.pair_records(database, source=config.records), config, database)
-    clf = fit_condition_classifier(bundle, database, ws.cache_dir)
+    ev = FilterEvaluation.open(bundle_root, queries, paper, config, pair_stride)
     report: dict[str, Any] = {}
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
     for q in queries:
-        run = ws_query_run(ws, q, database, _corruption(bundle, q, corrupt, seed))
+        run, est = ev.query(q, _corruption(ev.bundle, q, corrupt, seed))
         spf_cfg = filter_settings(run, paper, reject_outliers, restart_after)
-        est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
-        cov_c, mix_c = tune_constant_cov(ws, database, bundle.info(q).condition, spf_cfg)
-        # (noise, GSF?, method): the four methods, then the two model methods with every
-        # fix independent (the paper's filters)
-        specs = [
-            (constant_noise(run, cov_c, None), False, METHODS[0]),
-            (model_noise(run, models, est, "gaussian"), False, METHODS[1]),
-            (constant_noise(run, cov_c, mix_c), True, METHODS[2]),
-            (model_noise(run, models, est, "gmm"), True, METHODS[3]),
-            (model_noise(run, models, est, "gaussian", persistent=False), False, INDEPENDENT[0]),
-            (model_noise(run, models, est, "gmm", persistent=False), True, INDEPENDENT[1]),
-        ]
-        runs = [run_filter(run, noise, spf_cfg, gsf, name) for noise, gsf, name in specs]
+        runs = [run_filter(run, noise, spf_cfg, gsf, name)
+                for noise, gsf, name in ev.specs(q, run, est, spf_cfg)]  # fmt: skip
         block = block_length(run.timestamp, BOOTSTRAP_BLOCK_S)
-        report[q] = {
-            r.method: {
-                "d_err_m": r.d_err(run.true_xy),
-                "credibility": r.credibility(),
-                **r.intervals(run.true_xy, block),
-                "bootstrap_block": block,
-                "n_scored": int(r.started.sum()),
-                "n_rejected": r.n_rejected,
-                "n_restarts": r.n_restarts,
-            }
-            for r in runs
-        }
+        report[q] = {r.method: r.summary(run.true_xy, block) for r in runs}
         report[q]["measurement"] = _measurement_stats(run, runs[0].started)
         if not paper:
             report[q]["settings"] = _settings_of(spf_cfg, motion_preset_name(run))
@@ -347,7 +415,7 @@ def evaluate_filters(
     if out_dir is not None:
         from app.evaluation.filter_report import write_filter_artifacts
 
-        write_filter_artifacts(report, tracks, Path(out_dir), bundle, corrupt)
+        write_filter_artifacts(report, tracks, Path(out_dir), ev.bundle, corrupt)
     return report
 
 

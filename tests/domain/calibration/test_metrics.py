@@ -52,14 +52,19 @@ def step_model() -> dict:
 
 
 def test_a_calibrated_continuous_model_has_small_ece(rng: np.random.Generator) -> None:
-    scores = perfect_continuous(rng, 5000)
+    # 20,000 draws: ECE 0.0022 +- 0.0008 over seeds, > 9 standard deviations under 0.01
+    # (5,000 gave 0.0044 +- 0.0016, 3.5)
+    scores = perfect_continuous(rng, 20_000)
     assert expected_calibration_error(scores) < 0.01
     # no ties: the tie-aware ECE is the plain one
     assert expected_calibration_error(scores, tie_aware=True) == expected_calibration_error(scores)
 
 
 def test_a_miscalibrated_model_is_caught(rng: np.random.Generator) -> None:
-    u = rng.uniform(size=(4000, 1))
+    # 20,000 draws: the coverage at 0.95 has a binomial standard error of 0.0033 and the
+    # ECE one of ~0.002, so the tolerances are >= 5 of them (4,000 draws put the 0.02 on
+    # the coverage 2.7 of them away and 0.01 on the ECE 1.4: seeds failed)
+    u = rng.uniform(size=(20_000, 1))
     overconfident = CoverageScores.from_inside(LEVELS, u <= 0.7 * LEVELS[None, :])
     assert expected_calibration_error(overconfident) == pytest.approx(
         0.3 * np.mean(ECE_LEVELS), abs=0.01
@@ -175,7 +180,9 @@ def test_block_intervals_cover_a_persistent_mean_that_independent_ones_miss() ->
             lo, hi = bootstrap_mean_ci(x, block=block, n_boot=400)
             hit[block] += int(lo <= 0.0 <= hi)
             width[block].append(float(hi - lo))
-    assert hit[100] >= 28 and hit[1] <= 12  # block: ~90 % coverage; independent: ~20 %
+    # block: ~83 % coverage (33.0 +- 2.2 of 40 over 30 seeds); independent: ~14 % (5.7 +-
+    # 2.1): each bound > 3 standard deviations from its mean (28 was 2.3: seeds failed)
+    assert hit[100] >= 26 and hit[1] <= 13
     assert np.median(width[100]) > 5 * np.median(width[1])
     lo, hi = bootstrap_mean_ci(np.column_stack([np.zeros(30), np.ones(30)]), block=5)
     np.testing.assert_array_equal(lo, [0.0, 1.0])  # columns kept apart

@@ -29,8 +29,12 @@ def test_hdr_of_a_gaussian_is_its_chi_square_ellipse(level: float) -> None:
     log_det = np.log(np.linalg.det(COV))
     analytic = -0.5 * _chi2_2(level) - np.log(2 * np.pi) - 0.5 * log_det
     t = hdr_log_thresholds(SINGLE, [level])[0]
-    # Monte Carlo error of the (1 - c) quantile of log p with 20 000 draws
-    assert t == pytest.approx(analytic, abs=0.03 + 0.02 * _chi2_2(level))
+    # Monte Carlo error of the (1 - c) quantile of log p with n = 20 000 draws: log p is
+    # a constant minus an Exp(1) variable, whose c-quantile has the standard error
+    # sqrt(c / ((1 - c) n)) (0.03 at c = 0.95, 0.13 at 0.997); 4 of them, plus round-off
+    # (the former 0.03 + 0.02 chi2 was 2.9 and 2.0 standard errors at 0.95 and 0.997)
+    se = np.sqrt(level / ((1.0 - level) * 20_000))
+    assert t == pytest.approx(analytic, abs=4.0 * se + 0.01)
 
     rng = np.random.default_rng(1)
     pts = SINGLE.means[0] + rng.uniform(-8, 8, (4000, 2))

@@ -80,7 +80,9 @@ def test_no_fix_records_are_counted_not_fitted(records: ErrorRecords) -> None:
 
 def test_grouped_model_beats_pooled_when_pair_kinds_differ(rng: np.random.Generator) -> None:
     # the database's records are mostly cross-condition; the queries it serves are not
-    train = two_scale_records(rng, n_same=450, n_cross=2550)
+    # (1,350 same-condition records: the grouped ECE's sampling noise is then ~AUDIT;
+    # with 450 it was 0.022 +- 0.010 over 20 seeds, 1.8 standard deviations under 0.04)
+    train = two_scale_records(rng, n_same=1350, n_cross=7650)
     test = two_scale_records(rng, n_same=2000, n_cross=0)
     cfg = ErrorModelConfig(gmm=None, binning=BinningConfig(n_bins=3, min_count=100))
     pooled = fit_error_models(train, ErrorModelConfig(gmm=None, grouping=None, binning=cfg.binning))
@@ -88,7 +90,7 @@ def test_grouped_model_beats_pooled_when_pair_kinds_differ(rng: np.random.Genera
     ece_pooled = expected_calibration_error(score_records(pooled, test))
     ece_grouped = expected_calibration_error(score_records(grouped, test))
     assert ece_pooled > 0.15, "pooling serves same-condition queries the cross-condition scale"
-    assert ece_grouped < 0.04  # sampling noise of ~150 same-condition records per bin
+    assert ece_grouped < 0.04  # sampling noise of ~450 same-condition records per bin
     assert ece_grouped < ece_pooled / 4
 
 

@@ -141,7 +141,9 @@ def test_ten_percent_wrong_places_cost_the_product_filter_under_a_fifth(
     kind: str, seed: int
 ) -> None:
     """Over 8 drives of 30 s (2 Hz fixes), the product filter fed every fix stays within
-    1.2x of the same filter fed only the right-place fixes (MEASURED)."""
+    1.2x of the same filter fed only the right-place fixes. Over 100 drives the ratio
+    is 1.00 (SPF: every wrong place weighed away) and 1.05 (GSF); 8-drive batches give
+    1.049 +- 0.044 for the GSF, 3.4 standard deviations under 1.2."""
     rng = np.random.default_rng(seed)
     pairs = np.array([_mean_errors(rng, kind) for _ in range(8)])
     assert pairs[:, 0].sum() <= 1.2 * pairs[:, 1].sum()

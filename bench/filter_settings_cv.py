@@ -1,0 +1,99 @@
+"""Cross-validate the session filters' product settings over held-out traversals.
+
+For each held-out traversal (a fold) every candidate setting (chi-square gate on or
+off x restart after K fixes in a row failing it) runs the two model methods
+(Gaussian+SPF, GMM+GSF) in product mode. A fold's setting is the one with the lowest
+mean relative d_err (d_err / the raw fixes' mean error) over the *other* folds; its
+held-out figures are then read on the fold itself. Prints the per-fold choices and
+the grid.
+
+    .venv/bin/python bench/filter_settings_cv.py BUNDLE:QUERY [BUNDLE:QUERY ...]
+        [--out docs/results/filter_settings_cv.json]
+
+Gardens Point folds are the held-out copies ``bench/report_gardens_point.py`` builds
+(``--work``/heldout_<traversal>, one query each); the simulated ``paper`` preset's
+are its query traversals (``/data/paper:q_sunny`` ...). Cached query runs make a
+rerun cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.evaluation.filters import FilterEvaluation, filter_settings, motion_preset_name, run_filter
+
+METHODS = ("gaussian+spf", "gmm+gsf")
+GRID = tuple(itertools.product((False, True), (3, 5, 10, 20)))  # (reject_outliers, K)
+
+
+def fold_grid(bundle: Path, query: str) -> dict[str, Any]:
+    """Every setting's d_err (and credibility) for one held-out query in product mode."""
+    ev = FilterEvaluation.open(bundle, [query])
+    run, est = ev.query(query)
+    fixes = float(np.mean(np.linalg.norm(run.fix_xy[run.ok] - run.true_xy[run.ok], axis=1)))
+    out: dict[str, Any] = {"preset": motion_preset_name(run), "fixes_m": fixes, "grid": {}}
+    for reject, k in GRID:
+        cfg = filter_settings(run, False, reject, k)
+        for noise, gsf, name in ev.specs(query, run, est, cfg, METHODS):
+            r = run_filter(run, noise, cfg, gsf, name)
+            out["grid"][f"{name}|reject={int(reject)}|K={k}"] = {
+                "d_err_m": r.d_err(run.true_xy),
+                "credibility": r.credibility(),
+                "n_rejected": r.n_rejected,
+                "n_restarts": r.n_restarts,
+            }
+        print(f"{bundle.name}:{query} reject={reject} K={k} done", flush=True)
+    return out
+
+
+def choose(folds: dict[str, Any], method: str, held: str) -> tuple[bool, int]:
+    """The setting with the lowest mean relative d_err over the folds other than ``held``."""
+    others = [f for name, f in folds.items() if name != held]
+
+    def score(setting: tuple[bool, int]) -> float:
+        key = f"{method}|reject={int(setting[0])}|K={setting[1]}"
+        return float(np.mean([f["grid"][key]["d_err_m"] / f["fixes_m"] for f in others]))
+
+    return min(GRID, key=score)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("folds", nargs="+", help="BUNDLE:QUERY, one per held-out traversal")
+    p.add_argument("--out", type=Path)
+    args = p.parse_args()
+    folds: dict[str, Any] = {}
+    for spec in args.folds:
+        root, query = spec.rsplit(":", 1)
+        folds[query] = fold_grid(Path(root), query)
+    lines = ["| held out | preset | method | chosen on the other folds | held-out d_err (m) | fixes (m) | cred 68 / 95 / 99.7 |",
+             "|---|---|---|---|---:|---:|---|"]  # fmt: skip
+    choices: dict[str, Any] = {}
+    for held, f in folds.items():
+        for method in METHODS:
+            reject, k = choose(folds, method, held)
+            r = f["grid"][f"{method}|reject={int(reject)}|K={k}"]
+            cred = " / ".join(f"{100 * v:.0f}" for v in r["credibility"].values())
+            lines.append(f"| {held} | {f['preset']} | {method} | gate {'on' if reject else 'off'}, "
+                         f"K = {k} | {r['d_err_m']:.2f} | {f['fixes_m']:.2f} | {cred} |")  # fmt: skip
+            choices[f"{held}|{method}"] = {"reject_outliers": reject, "restart_after": k}
+    print("\n".join(lines))
+    print("\n| setting | " + " | ".join(f"{q} {m}" for q in folds for m in METHODS) + " |")
+    print("|---|" + "---:|" * (len(folds) * len(METHODS)))
+    for reject, k in GRID:
+        cells = [f"{folds[q]['grid'][f'{m}|reject={int(reject)}|K={k}']['d_err_m']:.2f}"
+                 for q in folds for m in METHODS]  # fmt: skip
+        print(f"| gate {'on' if reject else 'off'}, K = {k} | " + " | ".join(cells) + " |")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"folds": folds, "choices": choices}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
