@@ -36,6 +36,9 @@ class LocalizerSettings(BaseModel):
     mode: str = Field("per-traversal", pattern="^(per-traversal|pooled)$")
     query_keypoints: int | None = Field(None, ge=64, le=8192)
     min_inliers: int | None = Field(None, ge=0, description="None: the preset's default")
+    feature_cache_mb: float = Field(
+        256.0, ge=0, description="map-image features kept in memory (LRU); 0: read every time"
+    )
 
 
 class FilterSettings(BaseModel):
@@ -53,6 +56,16 @@ class FilterSettings(BaseModel):
 class SessionSettings(BaseModel):
     ttl_seconds: float = Field(3600.0, gt=0)
     ws_queue: int = Field(8, ge=1, le=1024, description="frames buffered per WebSocket")
+    history_length: int = Field(
+        1000, ge=0, le=100_000, description="updates kept per session for /history (0: none)"
+    )
+    idempotency_window_s: float = Field(
+        300.0, gt=0, le=7 * 86400, description="how long an Idempotency-Key's reply is kept"
+    )
+
+
+class UiSettings(BaseModel):
+    enabled: bool = Field(True, description="serve the web console at /ui (read-only pages)")
 
 
 class Settings(BaseSettings):
@@ -67,6 +80,7 @@ class Settings(BaseSettings):
     localizer: LocalizerSettings = LocalizerSettings()
     filter: FilterSettings = FilterSettings()
     sessions: SessionSettings = SessionSettings()
+    ui: UiSettings = UiSettings()
 
     @property
     def is_default_map(self) -> bool:

@@ -13,7 +13,18 @@ from starlette.concurrency import run_in_threadpool
 from app import __version__
 from app.api.errors import install_error_handlers
 from app.api.metrics import Metrics, install_metrics
-from app.api.routes import admin, health, localize, sessions, stream
+from app.api.routes import (
+    admin,
+    error_models,
+    health,
+    localize,
+    map_data,
+    metrics_summary,
+    session_events,
+    sessions,
+    stream,
+)
+from app.api.routes.ui import install_ui
 from app.api.uploads import BodyLimitMiddleware
 from app.config import Settings, get_settings
 from app.domain.imageio import ImageLimits
@@ -21,7 +32,8 @@ from app.services.localizer import LocalizerConfig
 from app.services.rebuild import RebuildManager, cli_command
 from app.services.runtime import MapRuntime
 from app.services.sessions import SessionDefaults, SessionService
-from app.storage.sessions import make_session_store
+from app.storage.session_feed import make_session_feed
+from app.storage.sessions import MemorySessionStore, RedisSessionStore, make_session_store
 
 log = logging.getLogger("credloc")
 
@@ -39,8 +51,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        store = make_session_store(settings.session_store, settings.sessions.ttl_seconds)
-        app.state.sessions = SessionService(store, session_defaults(settings))
+        store = session_store(settings)
+        feed = app.state.feed = make_session_feed(settings.session_store)
+        app.state.sessions = SessionService(store, session_defaults(settings), feed)
         runtime = await run_in_threadpool(load_runtime, settings)
         app.state.runtime = runtime
         app.state.rebuilds = RebuildManager(
@@ -53,6 +66,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.runtime = None
             runtime.close()
             store.close()
+            feed.close()
 
     app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
@@ -63,7 +77,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.limits.max_upload_bytes)
     for module in (health, localize, sessions, stream, admin):
         app.include_router(module.router)
+    for module in (map_data, error_models, metrics_summary, session_events):
+        app.include_router(module.router)
+    if settings.ui.enabled:
+        install_ui(app)
     return app
+
+
+def session_store(settings: Settings) -> MemorySessionStore | RedisSessionStore:
+    s = settings.sessions
+    return make_session_store(
+        settings.session_store, s.ttl_seconds, s.history_length, s.idempotency_window_s
+    )
 
 
 def load_runtime(settings: Settings) -> MapRuntime:
@@ -77,7 +102,8 @@ def load_runtime(settings: Settings) -> MapRuntime:
 
 def localizer_config(settings: Settings) -> LocalizerConfig:
     s = settings.localizer
-    changes: dict[str, Any] = {"mode": s.mode, "top_n": s.top_n, "limits": image_limits(settings)}
+    changes: dict[str, Any] = {"mode": s.mode, "top_n": s.top_n, "limits": image_limits(settings),
+                               "feature_cache_mb": s.feature_cache_mb}  # fmt: skip
     if s.query_keypoints is not None:
         changes["query_keypoints"] = s.query_keypoints
     if s.min_inliers is not None:

@@ -8,9 +8,10 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SettingsDep
+from app.api.replies import LocalizeOut, error_responses
 from app.api.uploads import locate_checked, parse_levels, read_image, require_multipart
 from app.domain.geo import enu_to_geodetic
-from app.services.fixes import DEFAULT_LEVELS, located_to_dict
+from app.services.fixes import DEFAULT_LEVELS, inliers_dict, located_to_dict
 
 router = APIRouter(tags=["localize"])
 
@@ -22,14 +23,18 @@ EXAMPLE = {
                     "bounds_m": {"0.68": 0.9, "0.95": 2.1, "0.997": 7.5},
                     "gmm": [{"weight": 0.9, "mean": [0.1, 0.0], "covariance": [[0.5, 0.0], [0.0, 0.2]]}]},
     "error_model_version": "v20261213T012200Z-3fa2c1",
-    "timings_ms": {"decode": 3.1, "extract": 82.0, "retrieve": 0.4, "match": 9.8, "verify": 12.5,
+    "timings_ms": {"decode": 3.1, "extract": 82.0, "retrieve": 0.4, "read": 0.6, "match": 9.8, "verify": 12.5,
                    "uncertainty": 0.1, "total": 108.4},
 }  # fmt: skip
 
 
 @router.post(
-    "/v1/localize", responses={200: {"content": {"application/json": {"example": EXAMPLE}}}}
-)
+    "/v1/localize",
+    response_model=LocalizeOut,
+    response_model_exclude_unset=True,
+    responses={200: {"content": {"application/json": {"example": EXAMPLE}}},
+               **error_responses(400, 413, 415, 422, 503)},
+)  # fmt: skip
 async def localize(
     request: Request,
     runtime: RuntimeDep,
@@ -47,6 +52,9 @@ async def localize(
         float | None,
         Form(allow_inf_nan=False, description="heading hint (rad): ignore map images facing away"),
     ] = None,
+    matches: Annotated[
+        bool, Form(description="also return the winner's inlier matches (inlier_matches)")
+    ] = False,
 ) -> dict[str, Any]:
     """Localize one image: position, matched image, n_kpm and its bin, covariance, bounds, mixture."""
     require_multipart(request.headers.get("content-type"))
@@ -56,7 +64,10 @@ async def localize(
     located = await run_in_threadpool(locate_checked, runtime.locate, data, lv, radius, heading)
     request.app.state.metrics.observe_located(located)
     origin = runtime.bundle.manifest.geodetic_origin
-    return shape_reply(located_to_dict(located, model), model, origin)
+    out = shape_reply(located_to_dict(located, model), model, origin)
+    if matches:
+        out["inlier_matches"] = inliers_dict(located)
+    return out
 
 
 def shape_reply(out: dict[str, Any], model: str, origin: dict[str, float] | None) -> dict[str, Any]:
