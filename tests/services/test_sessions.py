@@ -124,10 +124,10 @@ def test_the_reported_posterior_always_holds_the_persistent_part(kind: str) -> N
         (3.0, 900.0, 700.0), (3.5, -800.0, 900.0), (4.0, 400.0, -600.0),  # rejected, restart
     ]  # fmt: skip
     for t, x, y in frames:
-        rec, out = svc.apply_fix(rec.id, _persistent(t, x, y), 0.0)
+        rec, out = _both(svc.apply_fix(rec.id, _persistent(t, x, y), 0.0))
         _check_holds_bias(svc, rec, out, bias)
     assert out["restarted"] is True
-    rec, out = svc.apply_no_fix(rec.id, 5.0)
+    rec, out = _both(svc.apply_no_fix(rec.id, 5.0))
     _check_holds_bias(svc, rec, out, bias)
 
 
