@@ -78,7 +78,9 @@ def main() -> None:
                      for m in ("per-traversal", "pooled")}  # fmt: skip
         calib = evaluate_calibration(root, [q], out_dir=out / "calibration")[q]
         filters = evaluate_filters(root, [q], out_dir=out / "filters")[q]
-        summary[q] = {"retrieval": retrieval, "calibration": calib, "filters": filters}
+        paper = evaluate_filters(root, [q], out_dir=out / "filters_paper", paper=True)[q]
+        summary[q] = {"retrieval": retrieval, "calibration": calib, "filters": filters,
+                      "filters_paper": paper}  # fmt: skip
         print(f"done {q}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
@@ -111,20 +113,28 @@ def tables(summary: dict[str, Any]) -> str:
                     f"| {q} | {kind} | {reading} | {pct(m['ece'])} [{_ci(ci)}] "
                     f"| {pct(m['ece_tie_aware'])} [{_ci(ci_t)}] | {cov} |"
                 )
-    lines += ["", "| held out | method | d_err m [95% CI] | cred 0.68 / 0.95 / 0.997 | cred 0.68 95% CI |",
+    lines += ["", "| held out | mode | method | d_err m [95% CI] | credibility % 68 / 95 / 99.7 [95% CIs] |",
               "|---|---|---|---|---|"]  # fmt: skip
     for q, s in summary.items():
-        for method, m in s["filters"].items():
-            if not isinstance(m, dict) or "d_err_m" not in m:
-                continue
-            cred = " / ".join(f"{m['credibility'][k]:.3f}" for k in ("0.68", "0.95", "0.997"))
-            d_ci = m.get("d_err_ci_m") or [None, None]
-            c_ci = (m.get("credibility_ci") or {}).get("0.68") or [None, None]
-            d_txt = "n/a" if d_ci[0] is None else f"{d_ci[0]:.2f}, {d_ci[1]:.2f}"
-            lines.append(
-                f"| {q} | {method} | {m['d_err_m']:.2f} [{d_txt}] | {cred} | {_ci(c_ci)} |"
-            )
+        for mode, key in (("product", "filters"), ("paper", "filters_paper")):
+            block = s.get(key, {})
+            fixes = block.get("measurement", {}).get("mean_error_m")
+            if fixes is not None:
+                lines.append(f"| {q} | {mode} | raw fixes | {fixes:.2f} | |")
+            for method, m in block.items():
+                if isinstance(m, dict) and "d_err_m" in m:
+                    lines.append(f"| {q} | {mode} | {method} | {_filter_cells(m)} |")
     return "\n".join(lines)
+
+
+def _filter_cells(m: dict[str, Any]) -> str:
+    """d_err [CI] | each level's credibility [CI], in %."""
+    d_ci = m.get("d_err_ci_m") or [None, None]
+    d_txt = "n/a" if d_ci[0] is None else f"{d_ci[0]:.2f}, {d_ci[1]:.2f}"
+    cis = m.get("credibility_ci") or {}
+    cred = " / ".join(f"{pct(m['credibility'][k])} [{_ci(cis.get(k))}]"
+                      for k in ("0.68", "0.95", "0.997"))  # fmt: skip
+    return f"{m['d_err_m']:.2f} [{d_txt}] | {cred}"
 
 
 def _ci(ci: Any) -> str:
