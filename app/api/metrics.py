@@ -18,6 +18,7 @@ _NKPM_BUCKETS = (5, 10, 15, 20, 30, 50, 75, 100, 150, 200, 300, 400, 600, 800, 1
 class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        self._probes_seen = 0
         self.started = time.monotonic()  # for the JSON summary's uptime
         r = self.registry
         self.requests = Counter(
@@ -50,9 +51,29 @@ class Metrics:
             registry=r,
         )
         self.sessions = Gauge("credloc_live_sessions", "sessions in the session store", registry=r)
+        self.feature_cache = Gauge(
+            "credloc_feature_cache",
+            "map-feature cache of the served localizer: hits and misses since it was built, "
+            "entries, bytes and max_bytes (CREDLOC_LOCALIZER__FEATURE_CACHE_MB)",
+            ["kind"],
+            registry=r,
+        )
         self.ws_overflow = Counter(
             "credloc_ws_overflow_total",
             "WebSocket frames refused because the queue was full",
+            registry=r,
+        )
+        self.ws_frames = Counter(
+            "credloc_ws_frames_total",
+            "WebSocket frames answered, by reply type (posterior, error, overflow)",
+            ["reply"],
+            registry=r,
+        )
+        self.store_errors = Counter(
+            "credloc_session_store_errors_total",
+            "session-store failures answered 503 (outcome not_applied / unknown) or met by a "
+            "readiness or session-count probe (probe)",
+            ["outcome"],
             registry=r,
         )
         self.idempotent_replays = Counter(
@@ -60,6 +81,11 @@ class Metrics:
             "session updates re-sent with an applied Idempotency-Key, answered from the store",
             registry=r,
         )
+
+    def observe_store_error(self, exc: Exception) -> None:
+        detail = getattr(exc, "detail", None)
+        outcome = detail.get("outcome", "not_applied") if isinstance(detail, dict) else "probe"
+        self.store_errors.labels(outcome).inc()
 
     def observe_stages(self, timings_ms: Mapping[str, float]) -> None:
         for stage, ms in timings_ms.items():
@@ -77,9 +103,17 @@ class Metrics:
         winner = located.result.winner
         self.observe_localization(located.result.status, winner.n_kpm if winner else None)
 
-    def render(self, live_sessions: int | None) -> Response:
+    def render(
+        self, live_sessions: int | None, feature_cache: Any = None, probe_failures: int = 0
+    ) -> Response:
         if live_sessions is not None:
             self.sessions.set(live_sessions)
+        if feature_cache is not None:  # a storage.features.CacheStats
+            for kind in ("hits", "misses", "entries", "bytes", "max_bytes"):
+                self.feature_cache.labels(kind).set(getattr(feature_cache, kind))
+        if probe_failures > self._probes_seen:  # the session service counts them
+            self.store_errors.labels("probe").inc(probe_failures - self._probes_seen)
+            self._probes_seen = probe_failures
         return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
 
 
