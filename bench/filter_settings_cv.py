@@ -1,7 +1,7 @@
 """Cross-validate the session filters' product settings over held-out traversals.
 
 For each held-out traversal (a fold) every candidate setting (chi-square gate on or
-off x restart after K fixes in a row failing it) runs the two model methods
+off x restart after K fixes in a row failing it x the preset's process-noise scale) runs the two model methods
 (Gaussian+SPF, GMM+GSF) in product mode. A fold's setting is the one with the lowest
 mean relative d_err (d_err / the raw fixes' mean error) over the *other* folds; its
 held-out figures are then read on the fold itself. Prints the per-fold choices and
@@ -29,7 +29,18 @@ import numpy as np
 from app.evaluation.filters import FilterEvaluation, filter_settings, motion_preset_name, run_filter
 
 METHODS = ("gaussian+spf", "gmm+gsf")
-GRID = tuple(itertools.product((False, True), (3, 5, 10, 20)))  # (reject_outliers, K)
+# (reject_outliers, K, process-noise scale of the preset)
+GRID = tuple(itertools.product((False, True), (5, 10), (1.0, 2.0, 4.0)))
+
+
+def key_of(method: str, setting: tuple[bool, int, float]) -> str:
+    reject, k, scale = setting
+    return f"{method}|reject={int(reject)}|K={k}|noise={scale:g}"
+
+
+def label(setting: tuple[bool, int, float]) -> str:
+    reject, k, scale = setting
+    return f"gate {'on' if reject else 'off'}, K = {k}, noise x{scale:g}"
 
 
 def fold_grid(bundle: Path, query: str) -> dict[str, Any]:
@@ -38,26 +49,27 @@ def fold_grid(bundle: Path, query: str) -> dict[str, Any]:
     run, est = ev.query(query)
     fixes = float(np.mean(np.linalg.norm(run.fix_xy[run.ok] - run.true_xy[run.ok], axis=1)))
     out: dict[str, Any] = {"preset": motion_preset_name(run), "fixes_m": fixes, "grid": {}}
-    for reject, k in GRID:
-        cfg = filter_settings(run, False, reject, k)
+    for setting in GRID:
+        reject, k, scale = setting
+        cfg = filter_settings(run, False, reject, k, scale)
         for noise, gsf, name in ev.specs(query, run, est, cfg, METHODS):
             r = run_filter(run, noise, cfg, gsf, name)
-            out["grid"][f"{name}|reject={int(reject)}|K={k}"] = {
+            out["grid"][key_of(name, setting)] = {
                 "d_err_m": r.d_err(run.true_xy),
                 "credibility": r.credibility(),
                 "n_rejected": r.n_rejected,
                 "n_restarts": r.n_restarts,
             }
-        print(f"{bundle.name}:{query} reject={reject} K={k} done", flush=True)
+        print(f"{bundle.name}:{query} {label(setting)} done", flush=True)
     return out
 
 
-def choose(folds: dict[str, Any], method: str, held: str) -> tuple[bool, int]:
+def choose(folds: dict[str, Any], method: str, held: str) -> tuple[bool, int, float]:
     """The setting with the lowest mean relative d_err over the folds other than ``held``."""
     others = [f for name, f in folds.items() if name != held]
 
-    def score(setting: tuple[bool, int]) -> float:
-        key = f"{method}|reject={int(setting[0])}|K={setting[1]}"
+    def score(setting: tuple[bool, int, float]) -> float:
+        key = key_of(method, setting)
         return float(np.mean([f["grid"][key]["d_err_m"] / f["fixes_m"] for f in others]))
 
     return min(GRID, key=score)
@@ -77,19 +89,20 @@ def main() -> None:
     choices: dict[str, Any] = {}
     for held, f in folds.items():
         for method in METHODS:
-            reject, k = choose(folds, method, held)
-            r = f["grid"][f"{method}|reject={int(reject)}|K={k}"]
+            setting = choose(folds, method, held)
+            r = f["grid"][key_of(method, setting)]
             cred = " / ".join(f"{100 * v:.0f}" for v in r["credibility"].values())
-            lines.append(f"| {held} | {f['preset']} | {method} | gate {'on' if reject else 'off'}, "
-                         f"K = {k} | {r['d_err_m']:.2f} | {f['fixes_m']:.2f} | {cred} |")  # fmt: skip
-            choices[f"{held}|{method}"] = {"reject_outliers": reject, "restart_after": k}
+            lines.append(f"| {held} | {f['preset']} | {method} | {label(setting)} "
+                         f"| {r['d_err_m']:.2f} | {f['fixes_m']:.2f} | {cred} |")  # fmt: skip
+            choices[f"{held}|{method}"] = dict(zip(("reject_outliers", "restart_after",
+                                                    "noise_scale"), setting, strict=True))  # fmt: skip
     print("\n".join(lines))
     print("\n| setting | " + " | ".join(f"{q} {m}" for q in folds for m in METHODS) + " |")
     print("|---|" + "---:|" * (len(folds) * len(METHODS)))
-    for reject, k in GRID:
-        cells = [f"{folds[q]['grid'][f'{m}|reject={int(reject)}|K={k}']['d_err_m']:.2f}"
+    for setting in GRID:
+        cells = [f"{folds[q]['grid'][key_of(m, setting)]['d_err_m']:.2f}"
                  for q in folds for m in METHODS]  # fmt: skip
-        print(f"| gate {'on' if reject else 'off'}, K = {k} | " + " | ".join(cells) + " |")
+        print(f"| {label(setting)} | " + " | ".join(cells) + " |")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"folds": folds, "choices": choices}, indent=1) + "\n")

@@ -36,6 +36,7 @@ from app.domain.calibration.metrics import block_length, bootstrap_mean_ci
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.filters import (
     FILTER_PRESETS,
+    PRODUCT_DEFAULTS,
     GaussianSumFilter,
     GsfConfig,
     SigmaPointFilter,
@@ -146,13 +147,18 @@ def motion_preset(run: QueryRun) -> SpfConfig:
 
 
 def filter_settings(
-    run: QueryRun, paper: bool, reject_outliers: bool | None, restart_after: int | None
+    run: QueryRun,
+    paper: bool,
+    reject_outliers: bool | None,
+    restart_after: int | None,
+    noise_scale: float | None = None,
 ) -> SpfConfig:
     """The run's preset with the paper's Table II settings (every fix fused) or the
     product defaults a session gets (``filters.config.PRODUCT_DEFAULTS``); a given
-    ``reject_outliers`` / ``restart_after`` overrides either."""
+    ``reject_outliers`` / ``restart_after`` overrides either, ``noise_scale`` the
+    product's process-noise scale."""
     name = motion_preset_name(run)
-    cfg = paper_config(name) if paper else product_config(name)
+    cfg = paper_config(name) if paper else product_config(name, noise_scale=noise_scale)
     return replace(
         cfg,
         reject_outliers=cfg.reject_outliers if reject_outliers is None else reject_outliers,
@@ -421,7 +427,8 @@ def evaluate_filters(
 
 def _settings_of(cfg: SpfConfig, preset: str) -> dict[str, Any]:
     return {"mode": "product", "preset": preset, "gate_level": cfg.gate_level,
-            "reject_outliers": cfg.reject_outliers, "restart_after": cfg.restart_after}  # fmt: skip
+            "reject_outliers": cfg.reject_outliers, "restart_after": cfg.restart_after,
+            "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale}  # fmt: skip
 
 
 def _measurement_stats(run: QueryRun, scored: npt.NDArray[np.bool_]) -> dict[str, Any]:

@@ -115,11 +115,12 @@ def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path
 
 
 def _product(preset: str) -> dict[str, object]:
-    from app.domain.filters import product_config
+    from app.domain.filters import PRODUCT_DEFAULTS, product_config
 
     c = product_config(preset)
     return {"gate_level": c.gate_level, "reject_outliers": c.reject_outliers,
-            "restart_after": c.restart_after}  # fmt: skip
+            "restart_after": c.restart_after,
+            "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale}  # fmt: skip
 
 
 def test_evaluate_filters_paper_mode_fuses_every_fix(tiny: Path) -> None:

@@ -192,6 +192,7 @@ class ProductDefaults:
     reject_outliers: bool
     restart_after: int
     gate_level: float = 0.99
+    noise_scale: float = 1.0  # the preset's process-noise stds times this
 
 
 PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
@@ -205,11 +206,14 @@ def product_config(
     gate_level: float | None = None,
     reject_outliers: bool | None = None,
     restart_after: int | None = None,
+    noise_scale: float | None = None,
 ) -> SpfConfig:
     """The preset's SPF settings with its product defaults; a given value overrides."""
     d = PRODUCT_DEFAULTS[preset]
+    base = FILTER_PRESETS[preset]
     return replace(
-        FILTER_PRESETS[preset],
+        base,
+        noise=base.noise.scaled(d.noise_scale if noise_scale is None else noise_scale),
         gate_level=d.gate_level if gate_level is None else gate_level,
         reject_outliers=d.reject_outliers if reject_outliers is None else reject_outliers,
         restart_after=d.restart_after if restart_after is None else restart_after,

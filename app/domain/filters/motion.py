@@ -89,6 +89,13 @@ class ProcessNoise:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
 
+    def scaled(self, factor: float) -> ProcessNoise:
+        """Every acceleration std times ``factor`` (> 0): Q times ``factor ** 2``."""
+        if not (math.isfinite(factor) and factor > 0.0):
+            raise ValueError(f"noise scale must be finite and > 0, got {factor!r}")
+        return ProcessNoise(self.accel_std * factor, self.yaw_accel_std * factor,
+                            self.lateral_accel_std * factor)  # fmt: skip
+
     def Q(self, dt: float, heading: float = 0.0) -> FloatArray:
         """Process noise covariance (5, 5) over ``dt`` for a vehicle heading ``heading``.
 
