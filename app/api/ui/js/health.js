@@ -16,7 +16,8 @@
     if (ready) {
       credloc.message(el("error"), "");
       el("ready").innerHTML = [["status", `<span class="badge ${ready.status === "ready" ? "ok" : "bad"}">${esc(ready.status)}</span>`],
-        ["map loaded", ready.map ? "yes" : "no"], ["error models", esc(ready.error_models || "none")],
+        ["map loaded", ready.map ? "yes" : "no"], ["map version", esc(ready.map_version || "none")],
+        ["error models", esc(ready.error_models || "none")],
         ["session store", `<span class="${ready.session_store === "ok" ? "ok" : "bad"}">${esc(ready.session_store)}</span>`]]
         .map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
     }
@@ -25,7 +26,8 @@
   async function served() {
     const m = await api.get("/v1/map");
     const rows = [["map", esc(m.name)], ["built", esc(m.created_at || "–")],
-      ["feature preset", esc(m.feature_preset)], ["error models", esc(m.error_model_version || "none")],
+      ["feature preset", esc(m.feature_preset)], ["map version", esc(m.map_version || "none")],
+      ["error models", esc(m.error_model_version || "none")],
       ["served traversals", esc(m.served_traversals.join(", "))],
       ["traversals", m.traversals.map((t) => `${esc(t.name)} <span class="muted">${esc(t.condition)} · ${esc(t.role)} · ${t.n_images}</span>`).join("<br>")]];
     el("served").innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
