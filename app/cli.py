@@ -501,8 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     s.add_argument(
         "--reject-outliers", action="store_true",
-        help="filters: do not fuse fixes that fail the chi-square gate (the product "
-        "default; off with --paper)",
+        help="filters: do not fuse fixes that fail the chi-square gate (off in both "
+        "modes by default: cross-validation chose no gate, docs/filters.md)",
     )  # fmt: skip
     s.add_argument(
         "--restart-after", type=_int_at_least(0), default=None, metavar="K",

@@ -66,6 +66,8 @@ def main() -> None:
     p.add_argument("--src", type=Path, default=REPO.parent / "shared/data/gardens_point")
     p.add_argument("--work", type=Path, default=Path("/tmp/credloc-gp-report"))
     p.add_argument("--out", type=Path, default=REPO / "docs/results/gardens_point")
+    p.add_argument("--filters-only", action="store_true",
+                   help="only the filter evaluations (product and paper mode)")  # fmt: skip
     args = p.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     built = built_map(args.src, args.work)
@@ -74,17 +76,20 @@ def main() -> None:
     for q in names:
         root = held_out(built, q, args.work)
         out = args.out / q
-        retrieval = {m: evaluate_retrieval(root, [q], mode=m, n=3)[q]
-                     for m in ("per-traversal", "pooled")}  # fmt: skip
-        calib = evaluate_calibration(root, [q], out_dir=out / "calibration")[q]
         filters = evaluate_filters(root, [q], out_dir=out / "filters")[q]
         paper = evaluate_filters(root, [q], out_dir=out / "filters_paper", paper=True)[q]
-        summary[q] = {"retrieval": retrieval, "calibration": calib, "filters": filters,
-                      "filters_paper": paper}  # fmt: skip
+        summary[q] = {"filters": filters, "filters_paper": paper}
+        if not args.filters_only:
+            summary[q]["retrieval"] = {m: evaluate_retrieval(root, [q], mode=m, n=3)[q]
+                                       for m in ("per-traversal", "pooled")}  # fmt: skip
+            summary[q]["calibration"] = evaluate_calibration(
+                root, [q], out_dir=out / "calibration"
+            )[q]
         print(f"done {q}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
-    print(tables(summary))
+    name = "summary_filters.json" if args.filters_only else "summary.json"
+    (args.out / name).write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    print(tables(summary) if not args.filters_only else filter_table(summary))
 
 
 def tables(summary: dict[str, Any]) -> str:
@@ -113,8 +118,12 @@ def tables(summary: dict[str, Any]) -> str:
                     f"| {q} | {kind} | {reading} | {pct(m['ece'])} [{_ci(ci)}] "
                     f"| {pct(m['ece_tie_aware'])} [{_ci(ci_t)}] | {cov} |"
                 )
-    lines += ["", "| held out | mode | method | d_err m [95% CI] | credibility % 68 / 95 / 99.7 [95% CIs] |",
-              "|---|---|---|---|---|"]  # fmt: skip
+    return "\n".join(lines) + "\n\n" + filter_table(summary)
+
+
+def filter_table(summary: dict[str, Any]) -> str:
+    lines = ["| held out | mode | method | d_err m [95% CI] | credibility % 68 / 95 / 99.7 [95% CIs] |",
+             "|---|---|---|---|---|"]  # fmt: skip
     for q, s in summary.items():
         for mode, key in (("product", "filters"), ("paper", "filters_paper")):
             block = s.get(key, {})

@@ -34,6 +34,8 @@ GRID = tuple(itertools.product((0.78, 0.82, 0.86), (1.0, 2.0), (5,))) + (
     (0.82, 1.0, 3),
     (0.82, 1.0, 8),
 )
+# --quick: the MNN floor alone (the parameter the place metric moves most), 3 settings
+QUICK = ((0.78, 1.0, 5), DEFAULT, (0.86, 1.0, 5))
 TRAVERSALS = ("day_left", "day_right", "night_right")
 
 
@@ -69,14 +71,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, default=Path("/tmp/credloc-gp-report"))
     p.add_argument("--out", type=Path)
+    p.add_argument("--quick", action="store_true", help="3 MNN floors instead of the grid")
     args = p.parse_args()
-    errs = {s: {q: place_error_of(args.work, q, s) for q in TRAVERSALS} for s in GRID}
+    grid = QUICK if args.quick else GRID
+    errs = {s: {q: place_error_of(args.work, q, s) for q in TRAVERSALS} for s in grid}
     n = len(next(iter(errs[DEFAULT].values())))
     blocks = [np.arange(b, min(b + BLOCK, n)) for b in range(0, n, BLOCK)]
     rows: list[dict[str, Any]] = []
     for i, held in enumerate(blocks):
         rest = np.concatenate([b for j, b in enumerate(blocks) if j != i])
-        chosen = max(GRID, key=lambda s: (recall(errs[s], rest), s == DEFAULT))
+        chosen = max(grid, key=lambda s: (recall(errs[s], rest), s == DEFAULT))
         rows.append({
             "block": f"{held[0]}-{held[-1]}", "chosen": chosen,
             "recall": recall(errs[chosen], held), "recall_default": recall(errs[DEFAULT], held),
@@ -94,13 +98,13 @@ def main() -> None:
           f"points, mean {100 * vals.mean():.1f} %")  # fmt: skip
     print("\n| setting | all places | " + " | ".join(r["block"] for r in rows) + " |")
     print("|---|---:|" + "---:|" * len(rows))
-    for s in GRID:
+    for s in grid:
         cells = " | ".join(f"{100 * recall(errs[s], b):.1f}" for b in blocks)
         print(f"| {s} | {100 * recall(errs[s], np.arange(n)):.1f} | {cells} |")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        grid = {str(s): {q: e.tolist() for q, e in errs[s].items()} for s in GRID}
-        args.out.write_text(json.dumps({"blocks": rows, "place_errors": grid}, indent=1) + "\n")
+        table = {str(s): {q: e.tolist() for q, e in errs[s].items()} for s in grid}
+        args.out.write_text(json.dumps({"blocks": rows, "place_errors": table}, indent=1) + "\n")
 
 
 if __name__ == "__main__":

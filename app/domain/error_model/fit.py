@@ -66,7 +66,7 @@ from app.domain.error_model.groups import group_labels
 from app.domain.error_model.persistence import persistent_fraction
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
-from app.domain.error_model.wrong_place import far_radius, wrong_place_floors
+from app.domain.error_model.wrong_place import right_place_radius, wrong_place_floors
 from app.domain.types import FloatArray
 
 __all__ = [
@@ -146,7 +146,9 @@ def resolved(config: ErrorModelConfig, records: ErrorRecords) -> ErrorModelConfi
         return config
     if config.gaussian.separate_wrong_places:
         ok = records.only_ok()
-        radius = far_radius(np.hypot(ok.err_ego[:, 0], ok.err_ego[:, 1]), config.gaussian.cov_floor)
+        g = config.gaussian
+        norms = np.hypot(ok.err_ego[:, 0], ok.err_ego[:, 1])
+        radius = right_place_radius(norms, g.cov_floor, g.far_factor)
         records = ok.select(~_beyond(ok.err_ego, radius))
     return replace(config, pair_correlation=round(pair_correlation(records), 4))
 
@@ -262,7 +264,8 @@ def fit_traversal(
     cells = _cells(ok.err_ego, bins, own, labels, groups, binning.n_bins, *cell_args)
     levels = np.asarray(config.levels)
     # from every traversal's records: wrong places are too rare for one cell
-    g_floors = wrong_place_floors(ok.err_ego, bins, binning.n_bins, config.gaussian.cov_floor)
+    g_floors = wrong_place_floors(ok.err_ego, bins, binning.n_bins, config.gaussian.cov_floor,
+                                  config.gaussian.far_factor)  # fmt: skip
     separate = config.gaussian.separate_wrong_places
     noise = cells
     if separate:  # R from the right-place records only: the same cells without the far ones

@@ -66,6 +66,7 @@ from app.domain.error_model.bounds import (
 )
 from app.domain.error_model.frames import cov_to_map, trusted_mixture
 from app.domain.error_model.wrong_place import (
+    GAUSSIAN_FAR_FACTOR,
     WrongPlaceFloor,
     cell_wrong_place_rate,
     raised_non_increasing,
@@ -76,17 +77,22 @@ from app.domain.types import FloatArray
 @dataclass(frozen=True, slots=True)
 class GaussianConfig:
     """cov_level: c_R at which R is calibrated; cov_floor: min eigenvalue of R (m^2);
-    separate_wrong_places: R from the right-place errors, wrong-place rate beside it."""
+    separate_wrong_places: R from the right-place errors, wrong-place rate beside it;
+    far_factor: an error beyond far_factor x the map's median error norm is a wrong
+    place (``wrong_place.far_radius``; chosen by cross-validation, docs/filters.md)."""
 
     cov_level: float = 0.95
     cov_floor: float = 0.25
     trim_steps: int = 3
     ecdf_max_knots: int = 512
     separate_wrong_places: bool = True
+    far_factor: float = GAUSSIAN_FAR_FACTOR
 
     def __post_init__(self) -> None:
         if not 0.0 < self.cov_level < 1.0 or self.cov_floor <= 0.0:
             raise ValueError("cov_level must lie in (0, 1) and cov_floor be > 0")
+        if not (math.isfinite(self.far_factor) and self.far_factor > 1.0):
+            raise ValueError(f"far_factor must be finite and > 1, got {self.far_factor!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -95,11 +101,13 @@ class GaussianConfig:
             "trim_steps": self.trim_steps,
             "ecdf_max_knots": self.ecdf_max_knots,
             "separate_wrong_places": self.separate_wrong_places,
+            "far_factor": self.far_factor,
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GaussianConfig:
-        return cls(**{"separate_wrong_places": False, **d})  # files from before: R covers them
+        # files from before: R covers the wrong places; from before far_factor: 10
+        return cls(**{"separate_wrong_places": False, "far_factor": 10.0, **d})
 
 
 # ---------------------------------------------------------------- covariance math

@@ -25,6 +25,10 @@ import numpy.typing as npt
 from app.domain.types import FloatArray
 
 FAR_FACTOR = 10.0  # an error beyond 10x the map's median error is a wrong place
+# the Gaussian model's radius (GaussianConfig.far_factor): chosen by cross-validation
+# over Gardens Point traversals (docs/filters.md, "Product defaults"); the GMM's floor
+# keeps FAR_FACTOR
+GAUSSIAN_FAR_FACTOR = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,23 +47,43 @@ class WrongPlaceFloor:
     radius: float = float("inf")
 
 
-def far_radius(norms: FloatArray, floor: float) -> float:
-    """The map's wrong-place radius: ``FAR_FACTOR`` x the median error norm, at least
-    ``10 sqrt(floor)`` (step-valued errors, half of them exactly 0, have a median of 0)."""
+def far_radius(norms: FloatArray, floor: float, factor: float = FAR_FACTOR) -> float:
+    """The map's wrong-place radius: ``factor`` x the median error norm, at least
+    ``factor sqrt(floor)`` (step-valued errors, half of them exactly 0, have a median
+    of 0)."""
     median = float(np.median(norms)) if norms.size else 0.0
-    return max(FAR_FACTOR * median, 10.0 * float(np.sqrt(floor)))
+    return max(factor * median, factor * float(np.sqrt(floor)))
+
+
+def right_place_radius(norms: FloatArray, floor: float, factor: float) -> float:
+    """The Gaussian model's wrong-place radius: ``factor`` x the median norm of the
+    errors inside the map's wrong-place radius (:func:`far_radius`).
+
+    Taking the median of those only makes the radius, and so R, exactly independent
+    of how many errors lie far beyond it: adding wrong places tens of metres away
+    leaves every right-place error on the same side.
+    """
+    near = norms[norms <= far_radius(norms, floor)]
+    return far_radius(near, floor, factor)
 
 
 def wrong_place_floors(
-    err: FloatArray, bins: npt.NDArray[np.intp], n_bins: int, floor: float
+    err: FloatArray,
+    bins: npt.NDArray[np.intp],
+    n_bins: int,
+    floor: float,
+    factor: float | None = None,
 ) -> list[WrongPlaceFloor]:
     """Per bin floors from every record's error (n, 2) and bin index (n,).
 
-    Far = beyond :func:`far_radius`; with no far error anywhere the spread is that
-    radius times 10.
+    Far = beyond :func:`far_radius` (``factor`` None: the GMM's floor) or
+    :func:`right_place_radius` with ``factor`` (the Gaussian model); with no far error
+    anywhere the spread is that radius times 10.
     """
     norms = np.hypot(err[:, 0], err[:, 1])
-    radius = far_radius(norms, floor)
+    radius = (
+        far_radius(norms, floor) if factor is None else right_place_radius(norms, floor, factor)
+    )
     far = norms > radius
     spread = float(np.mean(norms[far] ** 2)) / 2.0 if far.any() else (10.0 * radius) ** 2
     n = np.bincount(bins, minlength=n_bins).astype(float)

@@ -197,7 +197,11 @@ class ProductDefaults:
 
 PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
     "car": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER),
-    "pedestrian": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER),
+    # Gardens Point, each traversal held out, chosen on the other two (docs/filters.md,
+    # "Product defaults"): every fold chose noise x4 and no gate for Gaussian+SPF
+    "pedestrian": ProductDefaults(
+        reject_outliers=False, restart_after=RESTART_AFTER, noise_scale=4.0
+    ),
 }
 
 

@@ -13,7 +13,7 @@ from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.fit import fit_error_models
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.synthetic import SyntheticErrorSpec, synthetic_records
-from app.domain.error_model.wrong_place import cell_wrong_place_rate, far_radius
+from app.domain.error_model.wrong_place import cell_wrong_place_rate, right_place_radius
 
 THREE = {"a": "day", "b": "day", "c": "night"}
 # fixed-width bins, so adding records cannot move the bin edges
@@ -58,8 +58,10 @@ def test_outliers_added_to_a_bin_leave_the_spf_covariance_unchanged(clean: Error
     # the outliers went into the wrong-place probability instead
     rate_before = [c.wrong_place_rate for c in before["a"].gaussian.cells["*"]]
     rate_after = [c.wrong_place_rate for c in after["a"].gaussian.cells["*"]]
-    assert all(r1 > 5 * r0 for r0, r1 in zip(rate_before, rate_after, strict=True))
-    assert all(0.05 < r < 0.2 for r in rate_after)
+    # (10 % of each bin's fixes added, shrunk toward the map's rate; the clean records'
+    # own rate is that of their tail beyond far_factor x the median: 0.17 in bin 0)
+    assert all(r1 > r0 + 0.04 for r0, r1 in zip(rate_before, rate_after, strict=True))
+    assert all(0.05 < r < 0.3 for r in rate_after)
     u = after["a"].gaussian.predict(200, 0.3)
     assert u.wrong_place_prob == rate_after[1]
     assert np.sqrt(u.wrong_place_var) > 50.0  # the spread of the wrong places, not the noise
@@ -80,7 +82,8 @@ def test_rates_fall_with_n_kpm_and_follow_the_records() -> None:
     rates = np.array([c.wrong_place_rate for c in g.cells["*"]])
     assert np.all(np.diff(rates) <= 0)  # raised to non-increasing, as the bounds
     ok = rec.only_ok()
-    radius = far_radius(np.hypot(*ok.err_ego.T), CONFIG.gaussian.cov_floor)
+    g_cfg = CONFIG.gaussian
+    radius = right_place_radius(np.hypot(*ok.err_ego.T), g_cfg.cov_floor, g_cfg.far_factor)
     mine = ok.select(ok.db_traversal == "a")
     low = mine.n_kpm < 150
     share = float(np.mean(np.hypot(*mine.err_ego[low].T) > radius))

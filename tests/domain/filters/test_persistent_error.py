@@ -46,14 +46,16 @@ def test_a_persistent_offset_is_credible_only_when_carried(rng, kind: str) -> No
     config = SpfConfig()
     filt = SigmaPointFilter(config) if kind == "spf" else GaussianSumFilter()
     told = biased_runs(rng, filt, config, rho=0.8, rho_told=0.8, runs=300, n=25)
-    naive = biased_runs(rng, filt, config, rho=0.8, rho_told=0.0, runs=300, n=25)
-    # 300 tracks: the binomial standard error is ~1.3 points at 0.95, ~2.7 at 0.68, and
-    # ~2.3 at the naive filter's ~0.81 (0.807 on one machine, 0.79 on another): each
-    # bound sits at least 3 of them from what it is checked against
-    assert abs(np.mean(told <= 0.95) - 0.95) < 0.04
-    assert abs(np.mean(told <= 0.68) - 0.68) < 0.08
-    # averaging the offset away is overconfident: midway between ~0.81 and the 0.95
-    # that carrying it gives, > 3 standard errors from both
+    naive = biased_runs(rng, filt, config, rho=0.8, rho_told=0.0, runs=600, n=25)
+    # Each bound sits >= 3 binomial standard errors from the statistic's mean over seeds
+    # (SPF, seeds 0-2: told 0.95-coverage 0.94-0.97, 0.68-coverage 0.70-0.71, naive
+    # 0.80-0.83 at 300 tracks; another machine measured a naive 0.79-0.81 at seed 0).
+    # 300 told tracks: standard error 1.3 points at 0.95 (0.91 is 3.6 under ~0.955,
+    # 0.995 3.2 over), 2.7 at 0.68 (0.60 / 0.79 are 3.9 / 3.1 from ~0.705); 600 naive
+    # tracks: 1.6 points at ~0.815, so 0.88 is 4 over it.
+    assert 0.91 < np.mean(told <= 0.95) < 0.995
+    assert 0.60 < np.mean(told <= 0.68) < 0.79
+    # averaging the offset away is overconfident
     assert np.mean(naive <= 0.95) < 0.88
 
 
