@@ -48,11 +48,11 @@ def test_a_persistent_offset_is_credible_only_when_carried(rng, kind: str) -> No
     told = biased_runs(rng, filt, config, rho=0.8, rho_told=0.8, runs=300, n=25)
     naive = biased_runs(rng, filt, config, rho=0.8, rho_told=0.0, runs=600, n=25)
     # Each bound sits >= 3 binomial standard errors from the statistic's mean over seeds
-    # (SPF, seeds 0-2: told 0.95-coverage 0.94-0.97, 0.68-coverage 0.70-0.71, naive
-    # 0.80-0.83 at 300 tracks; another machine measured a naive 0.79-0.81 at seed 0).
-    # 300 told tracks: standard error 1.3 points at 0.95 (0.91 is 3.6 under ~0.955,
-    # 0.995 3.2 over), 2.7 at 0.68 (0.60 / 0.79 are 3.9 / 3.1 from ~0.705); 600 naive
-    # tracks: 1.6 points at ~0.815, so 0.88 is 4 over it.
+    # (SPF, seeds 0-3 at 300 tracks: told 0.95-coverage 0.94-0.97, mean 0.951; 0.68-
+    # coverage 0.70-0.71; naive 0.80-0.85, mean 0.819; another machine measured a naive
+    # 0.79-0.81 at seed 0). 300 told tracks: standard error 1.3 points at 0.95 (0.91 is
+    # 3.3 under 0.951, 0.995 3.5 over), 2.7 at 0.68 (0.60 / 0.79 are 3.9 / 3.2 from
+    # 0.704); 600 naive tracks: 1.6 points at 0.82, so 0.88 is 3.8 over it.
     assert 0.91 < np.mean(told <= 0.95) < 0.995
     assert 0.60 < np.mean(told <= 0.68) < 0.79
     # averaging the offset away is overconfident
