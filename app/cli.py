@@ -340,7 +340,9 @@ def ensure_demo_map(map_dir: Path, preset: str = "demo") -> None:
     bundle = open_bundle(map_dir, require=("features", "index"))
     if ErrorModelStore(bundle.error_models_dir).current() is None:
         log.warning("demo map: fitting error models (cross-validation of its traversals)")
-        build_error_models(map_dir, self_check=True)
+        build_error_models(
+            map_dir, progress=_progress_printer(False, "cross-validation"), self_check=True
+        )
 
 
 # -- parser ---------------------------------------------------------------------------
