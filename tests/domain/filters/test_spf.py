@@ -294,10 +294,13 @@ def test_nis_and_credibility_consistent_on_simulated_ctrv(rng) -> None:
             passed.append(upd.passed)
             levels.append(credible_level(position_marginal(b.state), truth[:2])[0])
     levels_arr = np.array(levels)
+    # over seeds 0-18 (mean, sd): NIS 2.021, 0.045; passed 0.9889, 0.0026; credibility
+    # 0.679, 0.016 / 0.947, 0.007 / 0.996, 0.003: each bound is >= 3 sd from the mean
+    # (the 68 % one was 0.04, 2.5 sd, and 0.95's 0.025 3.0)
     assert np.mean(nis) == pytest.approx(2.0, abs=0.2)
     assert np.mean(passed) == pytest.approx(0.99, abs=0.01)
     observed = [np.mean(levels_arr <= c) for c in DEFAULT_LEVELS]
-    assert np.all(np.abs(np.subtract(observed, DEFAULT_LEVELS)) <= [0.04, 0.025, 0.01])
+    assert np.all(np.abs(np.subtract(observed, DEFAULT_LEVELS)) <= [0.05, 0.03, 0.01])
 
 
 @pytest.mark.parametrize("bound", [None, 1.0], ids=["unbounded", "car-bound"])
