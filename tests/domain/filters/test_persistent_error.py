@@ -47,13 +47,12 @@ def test_a_persistent_offset_is_credible_only_when_carried(rng, kind: str) -> No
     filt = SigmaPointFilter(config) if kind == "spf" else GaussianSumFilter()
     told = biased_runs(rng, filt, config, rho=0.8, rho_told=0.8, runs=300, n=25)
     naive = biased_runs(rng, filt, config, rho=0.8, rho_told=0.0, runs=600, n=25)
-    # Each bound sits >= 3 binomial standard errors from the statistic's mean over seeds
-    # (SPF, seeds 0-3 at 300 tracks: told 0.95-coverage 0.94-0.97, mean 0.951; 0.68-
-    # coverage 0.70-0.71; naive 0.80-0.85, mean 0.819; another machine measured a naive
-    # 0.79-0.81 at seed 0). 300 told tracks: standard error 1.3 points at 0.95 (0.91 is
-    # 3.3 under 0.951, 0.995 3.5 over), 2.7 at 0.68 (0.60 / 0.79 are 3.9 / 3.2 from
-    # 0.704); 600 naive tracks: 1.6 points at 0.82, so 0.88 is 3.8 over it.
-    assert 0.91 < np.mean(told <= 0.95) < 0.995
+    # Each bound sits >= 3 standard deviations from the statistic's mean over seeds
+    # (SPF, seeds 0-5 at 300 tracks, mean +- sd: told 0.95-coverage 0.946 +- 0.013, so
+    # 0.90 is 3.5 under and 0.995 3.8 over; 0.68-coverage 0.706 +- 0.010, 0.60 / 0.79
+    # far off; naive 0.818 +- 0.019, another machine measured 0.79-0.81 at seed 0; with
+    # 600 naive tracks its sd is ~0.014, so 0.88 is 4.5 over it).
+    assert 0.90 < np.mean(told <= 0.95) < 0.995
     assert 0.60 < np.mean(told <= 0.68) < 0.79
     # averaging the offset away is overconfident
     assert np.mean(naive <= 0.95) < 0.88
