@@ -43,8 +43,8 @@ class Located:
     map_version: str | None = None
 
     def measurement(self, timestamp: float, kind: str = "gaussian") -> Measurement | None:
-        """The filter's input: Gaussian error from the Gaussian model, mixture from the GMM;
-        the persistent fraction of the ``kind`` model the filter will use."""
+        """The filter's input: mixture from the GMM; the error N(0, covariance) and the
+        persistent fraction of the ``kind`` model the filter will use."""
         w = self.result.winner
         if w is None or self.gaussian is None:
             return None
@@ -52,9 +52,13 @@ class Located:
         source = {"traversal": w.traversal, "image_id": w.image_id, "n_kpm": w.n_kpm,
                   "bin": self.gaussian.bin_index, "error_model_version": self.error_model_version}  # fmt: skip
         noise = self.gmm if kind == "gmm" and self.gmm is not None else self.gaussian
+        # the error N(0, covariance) of the model whose persistent share rho is taken, so
+        # the persistent part rho * covariance a filter carries is that model's (a GSF's
+        # is the GMM's, as `evaluate filters` has it; the Gaussian's right-place R is
+        # narrower than the mixture's modes and left a GSF's posterior overconfident)
         rho = noise.persistent_fraction
-        g = self.gaussian  # R of the right-place errors, and the chance of a wrong place
-        return Measurement(timestamp, w.pose.xy, g.as_gaussian(), mixture, source,
+        g = self.gaussian  # the chance of a wrong place (the SPF's two-component likelihood)
+        return Measurement(timestamp, w.pose.xy, noise.as_gaussian(), mixture, source,
                            persistent_fraction=rho, wrong_place_prob=g.wrong_place_prob,
                            wrong_place_cov=g.wrong_place_cov())  # fmt: skip
 

@@ -242,6 +242,48 @@ def test_a_frame_carries_the_persistent_share_of_the_model_its_filter_uses() -> 
     assert np.trace(spf_gmm.error.cov) == pytest.approx(full - floor_part, rel=0.05)
 
 
+def test_a_gsf_frame_carries_the_persistent_part_of_the_gmm_not_of_the_gaussian_r() -> None:
+    """A GSF's fix error and its persistent part rho * covariance come from the GMM
+    (as `evaluate filters` builds them), not from the Gaussian model's right-place R:
+    with a lane offset 5 m to the left in a fifth of the records (beyond the Gaussian's
+    3x-median radius, inside the GMM's), R leaves the mode out and a GSF reading its
+    persistent part from R was overconfident (demo map: 18 % of frames inside the 95 %
+    ellipse)."""
+    from app.api.routes.sessions import frame_measurement
+    from app.domain.error_model.config import ErrorModelConfig
+    from app.domain.error_model.fit import fit_error_models
+    from app.domain.error_model.records import ErrorRecords
+    from app.domain.types import LocalizationResult, Pose2, VerifiedCandidate
+    from app.services.fixes import Located
+
+    rng = np.random.default_rng(1)
+    n = 3000  # ten query traversals of 300 frames; two in another lane, 5 m to the left
+    lane = np.repeat(np.where(np.arange(10) < 2, 5.0, 0.0), 300)
+    err = np.column_stack([np.zeros(n), lane]) + 0.7 * rng.normal(size=(n, 2))
+    recs = ErrorRecords(
+        n_kpm=rng.integers(50, 400, n), err_ego=err,
+        db_traversal=np.full(n, "m"), query_traversal=np.repeat([f"q{k}" for k in range(10)], 300),
+        db_condition=np.full(n, "day"), query_condition=np.full(n, "day"), status=np.full(n, "ok"),
+    )  # fmt: skip
+    model = fit_error_models(recs, ErrorModelConfig())["m"]
+    heading = 0.7
+    g, m = (model.predict(150, heading, kind=k) for k in ("gaussian", "gmm"))
+    # the Gaussian's R leaves the other lane out; the GMM's covariance has it (rotated)
+    left = np.array([-np.sin(heading), np.cos(heading)])
+    assert left @ m.covariance @ left > 2.0 * (left @ g.covariance @ left)
+    w = VerifiedCandidate("m", 3, "img3", Pose2(1.0, 2.0, heading), 200, 150, 0.9)
+    located = Located(LocalizationResult("ok", w, (w,)), g, m, "day", {}, "v1")
+    fix = frame_measurement(located, "gsf", None, 1.0)
+    assert fix.error_mixture is not None
+    np.testing.assert_allclose(fix.error.cov, m.covariance)
+    assert m.persistent_fraction > 0.0
+    np.testing.assert_allclose(fix.persistent_cov(), m.persistent_fraction * m.covariance)
+    # the SPF's inputs are unchanged: R and the wrong-place rate of the Gaussian model
+    spf = frame_measurement(located, "spf", None, 1.0)
+    np.testing.assert_allclose(spf.error.cov, g.covariance)
+    assert spf.wrong_place_prob == g.wrong_place_prob
+
+
 def _bare_fix(t: float, x: float, y: float) -> dict:
     """A client fix without a heading."""
     return {"timestamp": t, "position": {"x": x, "y": y}, "covariance": [[1.0, 0.0], [0.0, 1.0]]}
