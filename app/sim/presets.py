@@ -1,9 +1,12 @@
 """Named simulation presets and :func:`simulate_bundle`, which writes one as a map bundle.
 
 ``paper`` is the paper's layout: 9 database traversals (3 sunny, 3 night, 3 snow)
-and one query traversal per condition on a 1.75 km route. ``demo`` is a 300 m loop
-with five database and two query traversals that simulates in well under a minute;
-``tiny`` is a few frames for tests.
+and one query traversal per condition on a 1.75 km route. ``fleet`` is ``paper`` cut to
+its first 700 frames with held-out query drives appended (:func:`with_query_drives`):
+the 12 ``paper`` traversals are byte for byte the first 700 frames of the full ones,
+and each new drive draws its lane, misalignment, light and movers from the same
+distributions. ``demo`` is a 300 m loop with five database and two query traversals
+that simulates in well under a minute; ``tiny`` is a few frames for tests.
 
 Frames are rendered in worker processes (``workers``) and streamed, in order, into
 the bundle. Every frame is a pure function of (preset, seed, traversal, frame), so
@@ -13,9 +16,10 @@ the bundle's images and tables are byte-identical whatever the number of workers
 from __future__ import annotations
 
 import multiprocessing as mp
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from fnmatch import fnmatch
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -27,7 +31,7 @@ from tqdm import tqdm
 from app.sim.camera import Camera
 from app.sim.traversal import TraversalPlan, TraversalSpec, encode, plan_traversal, render_frame
 from app.sim.world import WorldSpec, build_route, build_world
-from app.storage.bundle import MapBundle
+from app.storage.bundle import MANIFEST, BundleError, MapBundle, open_bundle
 from app.storage.tables import TraversalTable
 
 SIM_VERSION = 1
@@ -90,6 +94,39 @@ SIM_PRESETS: dict[str, SimPreset] = {
         "tiny", TINY_ROUTE, _db(("sunny", 1), ("snow", 1)) + _queries("night"), max_frames=6
     ),
 }
+
+
+FLEET_FRAMES = 700  # the crop docs/ uses: the route's first ~700 m
+FLEET_DRIVES = 4  # per database condition; both lanes in every condition
+
+
+def with_query_drives(preset: SimPreset, per_condition: int) -> SimPreset:
+    """``preset`` with ``per_condition`` held-out drives per database condition appended.
+
+    Drive ``r`` of the c-th condition is traversal index ``len(traversals) + 3 r + c``
+    (for three conditions): its plan, like every traversal's, is a pure function of
+    (seed, index), so earlier traversals and drives are unchanged when more are added,
+    and the lane side (index parity) alternates within each condition. The drives are
+    named ``fleet_<condition>_<r + 1:02d>``.
+    """
+    if per_condition < 0:
+        raise ValueError(f"query drives per condition must be >= 0, got {per_condition}")
+    conditions = list(dict.fromkeys(t.condition for t in preset.traversals if t.role == "database"))
+    drives = tuple(
+        TraversalSpec(f"fleet_{c}_{r + 1:02d}", c, role="query")
+        for r in range(per_condition)
+        for c in conditions
+    )
+    return replace(preset, traversals=preset.traversals + drives)
+
+
+def fleet_preset(per_condition: int = FLEET_DRIVES, max_frames: int = FLEET_FRAMES) -> SimPreset:
+    """The ``paper`` preset at ``max_frames`` frames with held-out query drives appended."""
+    paper = replace(SIM_PRESETS["paper"], name="fleet", max_frames=max_frames)
+    return with_query_drives(paper, per_condition)
+
+
+SIM_PRESETS["fleet"] = fleet_preset()
 
 
 def resolve_preset(preset: str | SimPreset) -> SimPreset:
@@ -160,6 +197,9 @@ def simulate_bundle(
     overwrite: bool = False,
     progress: bool = True,
     workers: int = 2,
+    append: bool = False,
+    only: Sequence[str] | None = None,
+    reuse: Path | None = None,
 ) -> MapBundle:
     """Simulate ``preset`` with ``seed`` and write it as a map bundle at ``out_dir``.
 
@@ -167,29 +207,110 @@ def simulate_bundle(
     With ``workers > 1`` frames are rendered in a ``spawn`` process pool, so a calling
     script needs the usual ``if __name__ == "__main__":`` guard. Raises
     :class:`~app.storage.bundle.BundleError` if ``out_dir`` is not empty and not
-    ``overwrite``.
+    ``overwrite`` or ``append``. ``append`` adds only the preset's traversals the
+    bundle lacks (after checking that those it holds are this preset's and seed's),
+    so query drives can be added to a built map and a killed run resumed.
     """
     sim = resolve_preset(preset)
     plans = plan_preset(sim, seed)
-    bundle = MapBundle.create(
-        out_dir,
-        name=f"sim-{sim.name}",
-        source=_source(sim, seed, plans),
-        camera=sim.camera.manifest(),
-        overwrite=overwrite,
-    )
-    total = sum(len(p.trajectory) for p in plans)
+    source = _source(sim, seed, plans)
+    if append and (Path(out_dir) / MANIFEST).is_file():
+        bundle = open_bundle(out_dir)
+        _check_same_world(bundle, sim, plans)
+        bundle.update_manifest(source={**bundle.manifest.source, **source})
+    else:
+        bundle = MapBundle.create(
+            out_dir,
+            name=f"sim-{sim.name}",
+            source=source,
+            camera=sim.camera.manifest(),
+            overwrite=overwrite,
+        )
+    have = set(bundle.traversal_names())
+    todo = [
+        k
+        for k, p in enumerate(plans)
+        if p.spec.name not in have
+        and (only is None or any(fnmatch(p.spec.name, pat) for pat in only))
+    ]
+    if reuse is not None:
+        todo = _copy_reusable(bundle, sim, plans, todo, open_bundle(reuse))
+    total = sum(len(plans[k].trajectory) for k in todo)
     with (
-        _frames(sim, seed, workers) as frames,
+        _frames(sim, seed, workers, todo) as frames,
         tqdm(total=total, disable=not progress, desc=f"simulate {sim.name}", unit="frame") as bar,
     ):
-        for plan in plans:
+        for k in todo:
             bundle.add_traversal(
-                traversal_table(plan, sim.image_format),
-                _ticking(frames(plan), bar),
-                role=plan.spec.role,
+                traversal_table(plans[k], sim.image_format),
+                _ticking(frames(plans[k]), bar),
+                role=plans[k].spec.role,
             )
+    order = {p.spec.name: k for k, p in enumerate(plans)}  # preset order, however written
+    listed = sorted(bundle.manifest.traversals, key=lambda t: order.get(t.name, len(order)))
+    if listed != list(bundle.manifest.traversals):
+        bundle.update_manifest(traversals=tuple(listed))
     return bundle
+
+
+def _copy_reusable(
+    bundle: MapBundle,
+    sim: SimPreset,
+    plans: tuple[TraversalPlan, ...],
+    todo: list[int],
+    source: MapBundle,
+) -> list[int]:
+    """Copy the traversals of ``todo`` that ``source`` holds complete; return the rest."""
+    src = source.manifest.source
+    have = {t.name: t for t in source.manifest.traversals}
+    left = []
+    for k in todo:
+        plan, name = plans[k], plans[k].spec.name
+        info = have.get(name)
+        recorded = src.get("misalignment_m", {}).get(name)
+        if (
+            info is None
+            or src.get("seed") != plan.seed
+            or src.get("route", {}).get("corners") != [list(c) for c in sim.world.corners]
+            or recorded is None
+            or not np.allclose(recorded, plan.offset, rtol=0, atol=0)
+            or info.n_images < len(plan.trajectory)
+        ):
+            left.append(k)
+            continue
+        table = source.table(name).subset(np.arange(len(plan.trajectory)))
+        first = source.traversal_dir(name) / "images" / str(table.file[0])
+        world = build_world(sim.world, plan.seed)
+        again = encode(render_frame(world, sim.camera, plan, 0), sim.image_format, sim.jpeg_quality)
+        if first.read_bytes() != again:
+            raise BundleError(f"{source.root}: {name} frame 0 differs from this code's render")
+        files = (
+            (str(f), (source.traversal_dir(name) / "images" / str(f)).read_bytes())
+            for f in table.file
+        )
+        bundle.add_traversal(table, files, role=plan.spec.role)
+    return left
+
+
+def _check_same_world(bundle: MapBundle, sim: SimPreset, plans: tuple[TraversalPlan, ...]) -> None:
+    """Refuse to append to a bundle whose traversals are not ``plans``' (other seed, size)."""
+    src = bundle.manifest.source
+    if src.get("generator") != "app.sim" or src.get("seed") != plans[0].seed:
+        raise BundleError(f"{bundle.root}: not simulated with this seed; cannot append")
+    by_name = {p.spec.name: p for p in plans}
+    for info in bundle.manifest.traversals:
+        plan = by_name.get(info.name)
+        recorded = src.get("misalignment_m", {}).get(info.name)
+        if (
+            plan is None
+            or info.n_images != len(plan.trajectory)
+            or recorded is None
+            or not np.allclose(recorded, plan.offset)
+        ):
+            raise BundleError(
+                f"{bundle.root}: traversal {info.name!r} is not preset {sim.name!r}'s "
+                "(other preset, seed or frame count); cannot append"
+            )
 
 
 def _ticking(items: Frames, bar: tqdm) -> Frames:
@@ -223,13 +344,19 @@ def _render_chunk(task: tuple[int, int, int]) -> list[tuple[str, bytes]]:
 
 
 @contextmanager
-def _frames(sim: SimPreset, seed: int, workers: int) -> Iterator[FrameSource]:
-    """Yield ``frames(plan)``: an iterator of (file name, bytes) in frame order."""
+def _frames(
+    sim: SimPreset, seed: int, workers: int, which: list[int] | None = None
+) -> Iterator[FrameSource]:
+    """Yield ``frames(plan)``: an iterator of (file name, bytes) in frame order.
+
+    ``which`` (default all) are the traversal indices to render, taken in that order.
+    """
     plans = plan_preset(sim, seed)
+    ks = range(len(plans)) if which is None else which
     tasks = [
-        (k, a, min(a + CHUNK, len(p.trajectory)))
-        for k, p in enumerate(plans)
-        for a in range(0, len(p.trajectory), CHUNK)
+        (k, a, min(a + CHUNK, len(plans[k].trajectory)))
+        for k in ks
+        for a in range(0, len(plans[k].trajectory), CHUNK)
     ]
     if workers <= 1:
         _WORKER.update(preset=sim, seed=seed)

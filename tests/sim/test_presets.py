@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.sim.presets import SIM_PRESETS, SimPreset, simulate_bundle
+from app.sim.presets import SIM_PRESETS, SimPreset, plan_preset, simulate_bundle, with_query_drives
 from app.sim.world import build_route
 from app.storage.bundle import BundleError, open_bundle
 
@@ -93,3 +93,32 @@ def test_whole_demo_bundle(tmp_path: Path) -> None:
     _check_follows_route(tmp_path / "demo", SIM_PRESETS["demo"])
     bundle = open_bundle(tmp_path / "demo")
     assert all(len(t) > 280 for t in bundle.tables())
+
+
+def test_fleet_keeps_paper_traversals_and_balances_lanes() -> None:
+    fleet, paper = SIM_PRESETS["fleet"], replace(SIM_PRESETS["paper"], max_frames=700)
+    fp, pp = plan_preset(fleet, 0), plan_preset(paper, 0)
+    assert [p.spec for p in fp[: len(pp)]] == [p.spec for p in pp]
+    for a, b in zip(fp, pp, strict=False):  # same plans: lane, misalignment, frames
+        assert a.lateral_m == b.lateral_m and np.array_equal(a.offset, b.offset)
+        assert np.array_equal(a.trajectory.x, b.trajectory.x)
+    drives = fp[len(pp) :]
+    assert all(p.spec.role == "query" and len(p.trajectory) == 700 for p in drives)
+    for c in ("sunny", "night", "snow"):
+        sides = [np.sign(p.lateral_m) for p in drives if p.spec.condition == c]
+        assert len(sides) == 4 and sides.count(1.0) == 2  # both lanes, every condition
+
+
+def test_appended_drives_are_the_bytes_of_a_fresh_simulation(
+    tiny_bundle: Path, tmp_path: Path
+) -> None:
+    more = with_query_drives(replace(SIM_PRESETS["tiny"], max_frames=4), 1)
+    grown = tmp_path / "grown"
+    simulate_bundle(more, grown, only=["fleet_*"], progress=False, workers=1)
+    simulate_bundle(more, grown, append=True, reuse=tiny_bundle, progress=False, workers=1)
+    simulate_bundle(more, tmp_path / "fresh", progress=False, workers=1)
+    assert _contents(grown) == _contents(tmp_path / "fresh")
+    names = [t.name for t in open_bundle(grown).manifest.traversals]
+    assert names == ["sunny_1", "snow_1", "q_night", "fleet_sunny_01", "fleet_snow_01"]
+    with pytest.raises(BundleError, match="cannot append"):
+        simulate_bundle("tiny", grown, append=True, progress=False, workers=1)
