@@ -52,15 +52,29 @@ def _print_json(obj: Any) -> None:
 
 # -- commands -------------------------------------------------------------------------
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from app.sim.presets import simulate_bundle
+    from dataclasses import replace
 
+    from app.sim.presets import fleet_preset, resolve_preset, simulate_bundle, with_query_drives
+
+    preset = resolve_preset(args.preset)
+    if args.query_drives is not None:
+        preset = (
+            fleet_preset(args.query_drives)
+            if args.preset == "fleet"
+            else with_query_drives(preset, args.query_drives)
+        )
+    if args.max_frames is not None:
+        preset = replace(preset, max_frames=args.max_frames)
     t0 = time.perf_counter()
     bundle = simulate_bundle(
-        args.preset,
+        preset,
         Path(args.bundle),
         seed=args.seed,
         overwrite=args.overwrite,
         workers=args.workers,
+        append=args.append,
+        only=args.only,
+        reuse=None if args.reuse is None else Path(args.reuse),
     )
     n = sum(t.n_images for t in bundle.manifest.traversals)
     print(f"simulated {n} images in {len(bundle.manifest.traversals)} traversals "
@@ -198,7 +212,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             Path(args.bundle), args.queries, config=_error_model_config(args),
             out_dir=Path(args.out) if args.out else None,
             progress=None if args.json else _progress_printer(False, "cross-validation"),
-            pair_stride=args.pair_stride,
+            pair_stride=args.pair_stride, reference_draws=args.reference_draws,
         )  # fmt: skip
     else:
         from app.evaluation.filters import evaluate_filters
@@ -312,7 +326,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--preset", default="demo")
     s.add_argument("--seed", type=_int_at_least(0), default=0)
     s.add_argument("--workers", type=_int_at_least(1), default=2)
+    s.add_argument("--query-drives", type=_int_at_least(0), metavar="N",
+                   help="held-out query drives per condition to append (fleet: default 4)")  # fmt: skip
+    s.add_argument("--max-frames", type=_int_at_least(1), metavar="N",
+                   help="frames per traversal (the first N of each full drive)")  # fmt: skip
     s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--append", action="store_true",
+                   help="add only the traversals the bundle lacks (more drives, or resume)")  # fmt: skip
+    s.add_argument("--only", type=_csv_list, metavar="PATTERN[,...]",
+                   help="simulate only the traversals whose names match (shell patterns)")  # fmt: skip
+    s.add_argument("--reuse", metavar="BUNDLE",
+                   help="copy traversals this longer bundle of the same seed holds complete")  # fmt: skip
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("import", help="import traversals (images + positions) into a bundle")
@@ -373,6 +397,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--restart-after", type=_int_at_least(0), default=None, metavar="K",
         help="filters: restart from the fix that makes K in a row fail the gate (default: "
         "the service's, filters.config.RESTART_AFTER; 0: never, the paper's filters)",
+    )  # fmt: skip
+    s.add_argument(
+        "--reference-draws", type=_int_at_least(0), default=0, metavar="N",
+        help="calibration: the finite-map reference from N redrawn maps (>= 200 for the "
+        "fleet tables; refits the models N times)",
     )  # fmt: skip
     _error_model_args(s)
     s.add_argument("--json", action="store_true")

@@ -3,6 +3,9 @@
 Query traversals are held out of the map, the error models refitted on the rest
 (``app/pipeline/modelbuild.py``'s held-out scoring, the same the build's self-check
 uses), and each query's fixes scored: reliability curve, ECE, coverage, sharpness.
+Over several query drives the report adds ``across_drives`` (``app/evaluation/
+fleet.py``): pooled and per-drive figures per condition and over all drives, with the
+perfect-model floor and, when asked for, the finite-map reference.
 """
 
 from __future__ import annotations
@@ -12,10 +15,20 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from app.domain.calibration.plots import reliability_diagram
 from app.domain.error_model.config import ErrorModelConfig
+from app.evaluation.fleet import across_drives, fleet_table_markdown
 from app.pipeline.crossval import Progress
-from app.pipeline.modelbuild import Workspace, evaluate_heldout, write_calibration_artifacts
+from app.pipeline.modelbuild import (
+    Workspace,
+    evaluate_heldout,
+    heldout_scores,
+    write_calibration_artifacts,
+)
 from app.services.served_models import KINDS
+from app.storage.atomic import atomic_write_json
 from app.storage.bundle import open_bundle
 
 
@@ -27,8 +40,13 @@ def evaluate_calibration(
     progress: Progress | None = None,
     paper_literal: bool = True,
     pair_stride: int = 1,
+    reference_draws: int = 0,
 ) -> dict[str, Any]:
-    """``credloc evaluate calibration``: held-out queries, models refitted without them."""
+    """``credloc evaluate calibration``: held-out queries, models refitted without them.
+
+    ``reference_draws`` > 0 also computes the finite-map reference with that many
+    redrawn maps (``app/evaluation/reference.py``; minutes per hundred draws).
+    """
     bundle = open_bundle(bundle_root, require=("features", "index"))
     unknown = [q for q in queries if q not in bundle.traversal_names()]
     if unknown:
@@ -40,7 +58,8 @@ def evaluate_calibration(
         )
     config = config or ErrorModelConfig()
     ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
-    report = evaluate_heldout(ws, queries, database, config, progress)
+    _, runs = heldout_scores(ws, queries, database, config, progress)
+    report = evaluate_heldout(ws, queries, database, config, runs=runs)
     if paper_literal:  # the same held-out queries scored with the paper's records
         readings = {
             "paper_literal": replace(config, fit_on="query", records="pairs"),
@@ -52,8 +71,43 @@ def evaluate_calibration(
             other = evaluate_heldout(ws, queries, database, cfg)
             for q in queries:
                 report[q][name] = {k: other[q][k] for k in KINDS if k in other[q]}
+    conditions = {q: bundle.info(q).condition for q in queries}
+    reference = None
+    if reference_draws > 0:
+        from app.evaluation.reference import finite_map_reference
+
+        reference = finite_map_reference(ws, runs, database, config, conditions, reference_draws)
+    across = across_drives(runs, conditions, config.grouping, reference)
     if out_dir is not None:
-        write_calibration_artifacts(
-            report, Path(out_dir), title=f"{bundle.manifest.name}: held out {', '.join(queries)}"
-        )
+        title = f"{bundle.manifest.name}: held out {', '.join(queries)}"
+        write_calibration_artifacts(report, Path(out_dir), title=title)
+        _write_fleet_artifacts(across, Path(out_dir), bundle.manifest.name)
+    report["across_drives"] = across
+    if out_dir is not None:
+        atomic_write_json(Path(out_dir) / "calibration.json", report)
     return report
+
+
+def _write_fleet_artifacts(across: dict[str, Any], out_dir: Path, name: str) -> None:
+    """The fleet rows: appended to calibration.md, pooled curves in reliability_fleet.png."""
+    md = out_dir / "calibration.md"
+    text = md.read_text() if md.is_file() else ""
+    md.write_text(text + "\nAcross drives (pooled over each group's held-out drives):\n\n"
+                  + fleet_table_markdown(across))  # fmt: skip
+    kinds = {k for g in across.values() for k in g}
+    curves = {
+        ("Gaussian" if k == "gaussian" else "GMM"): {
+            f"{g} ({f[k]['drives']} drives)": (
+                np.array(f[k]["curve"]["levels"]),
+                np.array(f[k]["curve"]["observed"]),
+            )
+            for g, f in across.items()
+            if k in f
+        }
+        for k in KINDS
+        if k in kinds
+    }
+    ece = {m: {c: across[c.split(" (")[0]][k]["ece"] for c in curves[m]}
+           for m, k in zip(curves, [k for k in KINDS if k in kinds], strict=True)}  # fmt: skip
+    reliability_diagram(curves, out_dir / "reliability_fleet.png",
+                        title=f"{name}: pooled over held-out drives", ece=ece)  # fmt: skip

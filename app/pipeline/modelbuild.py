@@ -22,7 +22,12 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.domain.calibration.metrics import block_length, calibration_report, coverage_warnings
+from app.domain.calibration.metrics import (
+    CoverageScores,
+    block_length,
+    calibration_report,
+    coverage_warnings,
+)
 from app.domain.calibration.plots import ece_table_markdown, reliability_diagram
 from app.domain.condition import ConditionClassifier, image_statistics
 from app.domain.error_model.config import ErrorModelConfig
@@ -189,13 +194,10 @@ def fit_models(
 BOOTSTRAP_BLOCK_S = 30.0
 
 
-def score(
-    models: dict[str, TraversalErrorModel], records: ErrorRecords, kind: str, block: int = 1
-) -> dict[str, Any]:
-    """Calibration figures of ``records`` (in time order when ``block`` > 1: the
+def calibration_figures(scores: CoverageScores, block: int = 1) -> dict[str, Any]:
+    """Calibration figures of ``scores`` (in time order when ``block`` > 1: the
     intervals resample runs of ``block`` consecutive fixes)."""
-    report = calibration_report(score_records(models, records, kind=kind), block=block)
-    d = report.to_dict()
+    d = calibration_report(scores, block=block).to_dict()
     return {
         "bootstrap_block": d["bootstrap_block"],
         "ece": d["ece"],
@@ -208,6 +210,47 @@ def score(
     }
 
 
+def score(
+    models: dict[str, TraversalErrorModel], records: ErrorRecords, kind: str, block: int = 1
+) -> dict[str, Any]:
+    """Calibration figures of ``records`` under ``models`` (:func:`calibration_figures`)."""
+    return calibration_figures(score_records(models, records, kind=kind), block)
+
+
+@dataclass(frozen=True)
+class HeldoutRun:
+    """One held-out traversal scored: its records (in frame order), the scores of each
+    model kind (rows = its fixes, in order) and the bootstrap block length."""
+
+    records: ErrorRecords
+    scores: dict[str, CoverageScores]
+    block: int
+
+
+def heldout_scores(
+    ws: Workspace,
+    queries: Sequence[str],
+    database: Sequence[str],
+    config: ErrorModelConfig,
+    progress: Progress | None = None,
+    query_stride: int = 1,
+    from_pairs: bool = False,
+) -> tuple[dict[str, TraversalErrorModel], dict[str, HeldoutRun]]:
+    """Fit on ``database`` alone, score each query traversal localized against it
+    (``from_pairs``: the query's run built from its cached pair runs)."""
+    fit_records = ws.pair_records(database, progress, config.records)
+    models = fit_models(fit_records, config, database, fitted_at=_now())
+    clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
+    runs: dict[str, HeldoutRun] = {}
+    for q in queries:
+        recs = ws.heldout_records(q, database, clf, stride=query_stride, from_pairs=from_pairs)
+        times = ws.bundle.table(q).timestamp[:: max(query_stride, 1)][recs.ok]
+        kinds = [k for k in KINDS if k == "gaussian" or config.gmm]
+        scores = {k: score_records(models, recs, kind=k) for k in kinds}
+        runs[q] = HeldoutRun(recs, scores, block_length(times, BOOTSTRAP_BLOCK_S))
+    return models, runs
+
+
 def evaluate_heldout(
     ws: Workspace,
     queries: Sequence[str],
@@ -216,29 +259,22 @@ def evaluate_heldout(
     progress: Progress | None = None,
     query_stride: int = 1,
     from_pairs: bool = False,
+    runs: dict[str, HeldoutRun] | None = None,
 ) -> dict[str, Any]:
-    """Fit on ``database`` alone, score each query traversal localized against it
-    (``from_pairs``: the query's run built from its cached pair runs)."""
-    fit_records = ws.pair_records(database, progress, config.records)
-    models = fit_models(fit_records, config, database, fitted_at=_now())
-    clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
+    """The calibration report of each query (``runs`` from :func:`heldout_scores`, else
+    computed here)."""
+    if runs is None:
+        _, runs = heldout_scores(ws, queries, database, config, progress, query_stride,
+                                 from_pairs)  # fmt: skip
     out: dict[str, Any] = {}
     for q in queries:
-        recs = ws.heldout_records(q, database, clf, stride=query_stride, from_pairs=from_pairs)
-        times = ws.bundle.table(q).timestamp[:: max(query_stride, 1)][recs.ok]
-        block = block_length(times, BOOTSTRAP_BLOCK_S)
+        run = runs[q]
         out[q] = {
-            "n": int(recs.ok.sum()),
-            "no_fix_rate": float(recs.no_fix_rate),
+            "n": int(run.records.ok.sum()),
+            "no_fix_rate": float(run.records.no_fix_rate),
             "condition": ws.bundle.info(q).condition,
         }
-        out[q].update(
-            {
-                kind: score(models, recs, kind, block=block)
-                for kind in KINDS
-                if kind == "gaussian" or config.gmm
-            }
-        )
+        out[q].update({k: calibration_figures(s, run.block) for k, s in run.scores.items()})
     return out
 
 
