@@ -71,8 +71,9 @@ def test_evaluate_calibration_cli_prints_the_documented_shape(tiny: Path) -> Non
     proc = credloc("evaluate", "calibration", str(tiny), "--queries", ",".join(query), "--json")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
-    assert set(report) == set(query)
-    for r in report.values():
+    assert set(report) == set(query) | {"across_drives"}  # per traversal, then the fleet
+    assert set(report["across_drives"]["all"]) == {"gaussian", "gmm"}
+    for r in (report[q] for q in query):
         assert r["n"] >= 0
         for kind in ("gaussian", "gmm"):
             assert 0.0 <= r[kind]["ece"] <= 1.0
