@@ -178,7 +178,9 @@ def _report_build(result: dict[str, Any], progress_json: bool) -> None:
             folds: dict[tuple[str, str], list[str]] = {}
             for w in warnings:  # one line per fold and model
                 folds.setdefault((w["traversal"], w["model"]), []).append(
-                    f"{w['verdict']} at {w['level']:g} ({w['observed']:.3f} inside)"
+                    f"{100 * w['observed']:.0f} % of fixes extrapolated (served widened)"
+                    if w["model"] == "support"
+                    else f"{w['verdict']} at {w['level']:g} ({w['observed']:.3f} inside)"
                 )
             for (t, kind), parts in folds.items():
                 print(f"  {t} held out ({kind}): {', '.join(parts)}", file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
@@ -12,6 +13,7 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 STAGES = ("decode", "extract", "retrieve", "match", "verify", "uncertainty", "filter")
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1, 2.5, 5)
+SUPPORT_WINDOW = 500  # fixes behind the extrapolated-fraction gauge
 _NKPM_BUCKETS = (5, 10, 15, 20, 30, 50, 75, 100, 150, 200, 300, 400, 600, 800, 1000)
 
 
@@ -48,6 +50,19 @@ class Metrics:
             ["status"],
             registry=r,
         )
+        self.support = Counter(
+            "credloc_fix_support_total",
+            "fixes by support flag (supported / extrapolated: a kind the map has not seen); "
+            "the rate of extrapolated fixes is rate(...{status='extrapolated'}) / rate(...)",
+            ["status"],
+            registry=r,
+        )
+        self.extrapolated_recent = Gauge(
+            "credloc_extrapolated_fraction",
+            f"share of the last {SUPPORT_WINDOW} fixes flagged extrapolated",
+            registry=r,
+        )
+        self._recent: deque[bool] = deque(maxlen=SUPPORT_WINDOW)
         self.sessions = Gauge("credloc_live_sessions", "sessions in the session store", registry=r)
         self.ws_overflow = Counter(
             "credloc_ws_overflow_total",
@@ -70,6 +85,14 @@ class Metrics:
         self.observe_stages(located.timings_ms)
         winner = located.result.winner
         self.observe_localization(located.result.status, winner.n_kpm if winner else None)
+        support = getattr(located, "support", None)
+        if support is not None:  # also a fix withheld as a no-fix (on_extrapolated=no_fix)
+            self.observe_support(support.status)
+
+    def observe_support(self, status: str) -> None:
+        self.support.labels(status).inc()
+        self._recent.append(status == "extrapolated")
+        self.extrapolated_recent.set(sum(self._recent) / len(self._recent))
 
     def render(self, live_sessions: int | None) -> Response:
         if live_sessions is not None:

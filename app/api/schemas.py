@@ -104,6 +104,11 @@ class SessionOptions(BaseModel):
         None,
         description="error model that feeds the filter (default: gaussian for spf, gmm for gsf)",
     )
+    on_extrapolated: Literal["widen", "no_fix"] | None = Field(
+        None,
+        description="a frame's fix flagged extrapolated: fuse it widened (default) or "
+        "treat the frame as a no-fix",
+    )
 
 
 class SessionCreate(BaseModel):

@@ -2,7 +2,12 @@
 
 Query traversals are held out of the map, the error models refitted on the rest
 (``app/pipeline/modelbuild.py``'s held-out scoring, the same the build's self-check
-uses), and each query's fixes scored: reliability curve, ECE, coverage, sharpness.
+uses), and each query's fixes scored as the service answers them: reliability curve,
+ECE, coverage, sharpness. Each query's run is built from its pair runs against every
+database traversal (the winner is the run with the most inliers), which also give
+every fix its support flag (``app/pipeline/support.py``); extrapolated fixes are
+scored with their widened regions, and ``extrapolated_fraction`` and the figures
+without the widening are reported beside.
 Over several query drives the report adds ``across_drives`` (``app/evaluation/
 fleet.py``): pooled and per-drive figures per condition and over all drives, with the
 perfect-model floor and, when asked for, the finite-map reference.
@@ -58,7 +63,7 @@ def evaluate_calibration(
         )
     config = config or ErrorModelConfig()
     ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
-    _, runs = heldout_scores(ws, queries, database, config, progress)
+    _, runs = heldout_scores(ws, queries, database, config, progress, from_pairs=True)
     report = evaluate_heldout(ws, queries, database, config, runs=runs)
     if paper_literal:  # the same held-out queries scored with the paper's records
         readings = {
@@ -68,7 +73,7 @@ def evaluate_calibration(
         for name, cfg in readings.items():
             if cfg == config:
                 continue
-            other = evaluate_heldout(ws, queries, database, cfg)
+            other = evaluate_heldout(ws, queries, database, cfg, from_pairs=True)
             for q in queries:
                 report[q][name] = {k: other[q][k] for k in KINDS if k in other[q]}
     conditions = {q: bundle.info(q).condition for q in queries}

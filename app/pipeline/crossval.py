@@ -48,6 +48,8 @@ def records_key(bundle: MapBundle, localizer: Localizer) -> str:
     cfg.pop("verify_workers", None)
     cfg.pop("torch_threads", None)
     cfg.pop("limits", None)
+    if cfg.get("verify_each_traversal"):  # the default: keys of runs cached before it stay
+        cfg.pop("verify_each_traversal")
     payload = {
         "preset": localizer.preset.name,
         "index": bundle.manifest.stages.get("index"),

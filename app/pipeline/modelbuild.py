@@ -37,6 +37,7 @@ from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
 from app.pipeline.crossval import (
     Progress,
+    QueryRun,
     collect_records,
     pair_run,
     query_run,
@@ -44,6 +45,7 @@ from app.pipeline.crossval import (
     traversal_conditions,
     winner_run,
 )
+from app.pipeline.support import RunSupport, run_support, served_scores
 from app.services.localizer import Localizer, LocalizerConfig
 from app.services.served_models import KINDS, ErrorModelSet
 from app.storage.atomic import atomic_write_json
@@ -119,6 +121,13 @@ class Workspace:
             self.localizer, traversals, self.cache_dir, source, progress, self.workers, self.stride
         )
 
+    def pair_runs(self, query: str, database: Sequence[str], stride: int = 1) -> list[QueryRun]:
+        """``query`` localized against each database traversal alone (cached)."""
+        return [
+            pair_run(self.localizer, self.cache_dir, query, m, self.workers, stride)
+            for m in database
+        ]
+
     def heldout_records(
         self,
         query: str,
@@ -132,10 +141,7 @@ class Workspace:
         the (cached) pair runs of ``query`` against each database traversal instead of
         matching again (``crossval.winner_run``), as the winner records are built."""
         if from_pairs and corrupt is None:
-            run = winner_run([
-                pair_run(self.localizer, self.cache_dir, query, m, self.workers, stride)
-                for m in database
-            ])  # fmt: skip
+            run = winner_run(self.pair_runs(query, database, stride))
         else:
             run = query_run(
                 self.localizer, self.cache_dir, query, database, corrupt, self.workers, stride
@@ -220,11 +226,15 @@ def score(
 @dataclass(frozen=True)
 class HeldoutRun:
     """One held-out traversal scored: its records (in frame order), the scores of each
-    model kind (rows = its fixes, in order) and the bootstrap block length."""
+    model kind as served (rows = its fixes, in order; extrapolated fixes widened) and
+    the bootstrap block length. With ``support`` (fixes built from pair runs):
+    ``unwidened`` holds the same scores without the widening."""
 
     records: ErrorRecords
     scores: dict[str, CoverageScores]
     block: int
+    support: RunSupport | None = None
+    unwidened: dict[str, CoverageScores] | None = None
 
 
 def heldout_scores(
@@ -237,17 +247,25 @@ def heldout_scores(
     from_pairs: bool = False,
 ) -> tuple[dict[str, TraversalErrorModel], dict[str, HeldoutRun]]:
     """Fit on ``database`` alone, score each query traversal localized against it
-    (``from_pairs``: the query's run built from its cached pair runs)."""
+    (``from_pairs``: the query's run built from its cached pair runs, and each fix's
+    support flag from the same runs, extrapolated fixes scored widened)."""
     fit_records = ws.pair_records(database, progress, config.records)
     models = fit_models(fit_records, config, database, fitted_at=_now())
     clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
     runs: dict[str, HeldoutRun] = {}
+    kinds = [k for k in KINDS if k == "gaussian" or config.gmm]
     for q in queries:
         recs = ws.heldout_records(q, database, clf, stride=query_stride, from_pairs=from_pairs)
         times = ws.bundle.table(q).timestamp[:: max(query_stride, 1)][recs.ok]
-        kinds = [k for k in KINDS if k == "gaussian" or config.gmm]
-        scores = {k: score_records(models, recs, kind=k) for k in kinds}
-        runs[q] = HeldoutRun(recs, scores, block_length(times, BOOTSTRAP_BLOCK_S))
+        block = block_length(times, BOOTSTRAP_BLOCK_S)
+        base = {k: score_records(models, recs, kind=k) for k in kinds}
+        if not from_pairs:
+            runs[q] = HeldoutRun(recs, base, block)
+            continue
+        sup = run_support(models, ws.pair_runs(q, database, query_stride), ws.conditions,
+                          recs.query_condition.tolist())  # fmt: skip
+        served = {k: served_scores(models, recs, base[k], sup, k) for k in kinds}
+        runs[q] = HeldoutRun(recs, served, block, sup, base)
     return models, runs
 
 
@@ -275,6 +293,30 @@ def evaluate_heldout(
             "condition": ws.bundle.info(q).condition,
         }
         out[q].update({k: calibration_figures(s, run.block) for k, s in run.scores.items()})
+        if run.support is not None and run.unwidened is not None:
+            out[q]["extrapolated_fraction"] = run.support.extrapolated_fraction
+            out[q]["support"] = support_figures(run)
+    return out
+
+
+def support_figures(run: HeldoutRun) -> dict[str, Any]:
+    """What the flag did to one held-out traversal: the figures without the widening,
+    and the flagged fixes' median 95 % region radius with and without it."""
+    assert run.support is not None and run.unwidened is not None
+    flags = run.support.extrapolated
+    out: dict[str, Any] = {"n_extrapolated": int(flags.sum())}
+    for k, base in run.unwidened.items():
+        d = calibration_report(base).to_dict()
+        i95 = int(np.flatnonzero(np.isclose(base.levels, 0.95))[0])
+        flagged = {}
+        if flags.any():
+            flagged = {
+                "median_bound_95_m": float(np.median(run.scores[k].radius[flags, i95])),
+                "median_bound_95_unwidened_m": float(np.median(base.radius[flags, i95])),
+            }
+        out[k] = {"without_widening": {"ece": d["ece"], "coverage": {
+            c: d["coverage"][c] for c in ("0.68", "0.95", "0.997") if c in d["coverage"]},
+            "sharpness_m": d["sharpness"]}, "flagged": flagged}  # fmt: skip
     return out
 
 
@@ -399,6 +441,7 @@ def _meta(
         q: {
             "condition": r["condition"],
             "n": r["n"],
+            "extrapolated_fraction": r.get("extrapolated_fraction", 0.0),
             **{
                 k: {
                     "ece": r[k]["ece"],
@@ -432,6 +475,10 @@ def _meta(
     }
 
 
+#: a self-check fold with more of its fixes flagged extrapolated than this is warned about
+EXTRAPOLATED_WARNING = 0.5
+
+
 def self_check_warnings(per_traversal: dict[str, Any]) -> list[dict[str, Any]]:
     """The self-check folds whose coverage left its band (``coverage_warnings``).
 
@@ -441,6 +488,18 @@ def self_check_warnings(per_traversal: dict[str, Any]) -> list[dict[str, Any]]:
     instead of three"). A map that adds such a traversal removes it."""
     out = []
     for t, fold in per_traversal.items():
+        share = float(fold.get("extrapolated_fraction", 0.0))
+        if share > EXTRAPOLATED_WARNING:
+            out.append({
+                "traversal": t, "condition": fold["condition"], "model": "support",
+                "level": None, "observed": share, "band": [0.0, EXTRAPOLATED_WARNING],
+                "verdict": "extrapolated",
+                "message": (
+                    f"{t} held out: {100 * share:.0f} % of its fixes flagged extrapolated "
+                    "(the other conditions' best fixes disagree with the winner): the rest "
+                    "of the map holds no traversal of its kind; its fixes are served widened"
+                ),
+            })  # fmt: skip
         for kind in KINDS:
             if kind not in fold:
                 continue

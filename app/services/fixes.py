@@ -19,9 +19,16 @@ from typing import Any
 import numpy as np
 
 from app.domain.error_model.base import Uncertainty
+from app.domain.error_model.support import (
+    Support,
+    TraversalFix,
+    assess_support,
+    widen_gaussian,
+    widen_gmm,
+)
 from app.domain.errors import InvalidInput, ModelNotReady
 from app.domain.imageio import ImageLimits, decode_image
-from app.domain.types import LocalizationResult, Measurement, wrap_angle
+from app.domain.types import LocalizationResult, Measurement, VerifiedCandidate, wrap_angle
 from app.services.localizer import Localizer, result_to_dict
 from app.services.served_models import ErrorModelSet
 
@@ -40,6 +47,7 @@ class Located:
     condition_probabilities: dict[str, float]
     error_model_version: str | None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    support: Support | None = None  # None for a no-fix that was never a fix
 
     def measurement(self, timestamp: float, kind: str = "gaussian") -> Measurement | None:
         """The filter's input: Gaussian error from the Gaussian model, mixture from the GMM;
@@ -73,7 +81,13 @@ class FixService:
         levels: Sequence[float] = DEFAULT_LEVELS,
         radius: float | None = None,
         heading_hint: float | None = None,
+        on_extrapolated: str = "widen",
     ) -> Located:
+        """Localize ``data`` and answer with the uncertainty of the matched traversal's
+        models; a fix the other conditions' best fixes contradict is flagged
+        ``extrapolated`` and widened, or with ``on_extrapolated="no_fix"`` withheld."""
+        if on_extrapolated not in ON_EXTRAPOLATED:
+            raise InvalidInput(f"on_extrapolated must be one of {ON_EXTRAPOLATED}")
         models = self.models
         if models is None:
             raise ModelNotReady(
@@ -88,7 +102,7 @@ class FixService:
             result = _apply_heading_hint(result, heading_hint, self.localizer.config.inlier_floor)
         t = time.perf_counter()
         condition, probs = models.estimate_condition(image)
-        g = m = None
+        g = m = support = None
         if result.winner is not None:
             w = result.winner
             try:
@@ -101,9 +115,51 @@ class FixService:
                     )
             except ValueError as exc:  # a level that is not on the fitted grid
                 raise InvalidInput(str(exc)) from exc
+            support = fix_support(result, models, condition, self.localizer.config.inlier_floor)
+            if support.extrapolated:
+                g = widen_gaussian(g, support)
+                m = None if m is None else widen_gmm(m, support)
         timings = {**result.timings_ms, "uncertainty": round((time.perf_counter() - t) * 1000.0, 3)}
         timings["total"] = round((time.perf_counter() - t0) * 1000.0, 3)
-        return Located(result, g, m, condition, probs, models.version, timings)
+        located = Located(result, g, m, condition, probs, models.version, timings, support)
+        if support is not None and support.extrapolated and on_extrapolated == "no_fix":
+            return withheld(located)
+        return located
+
+
+ON_EXTRAPOLATED = ("widen", "no_fix")
+
+
+def fix_support(
+    result: LocalizationResult, models: ErrorModelSet, condition: str | None, floor: int
+) -> Support:
+    """The winner against each other traversal's best verified fix (n_kpm >= ``floor``),
+    each with its model's covariance for the query's estimated condition."""
+    assert result.winner is not None
+    best: dict[str, VerifiedCandidate] = {}
+    for c in result.candidates:
+        if c.n_kpm >= floor and c.traversal in models.models:
+            if c.traversal not in best or c.n_kpm > best[c.traversal].n_kpm:
+                best[c.traversal] = c
+    conditions = models.traversal_conditions()
+
+    def as_fix(c: VerifiedCandidate) -> TraversalFix:
+        u = models.predict(c.traversal, c.n_kpm, c.pose.heading, condition, "gaussian")
+        return TraversalFix(c.traversal, conditions.get(c.traversal, ""), c.pose.xy, c.n_kpm,
+                            u.covariance)  # fmt: skip
+
+    w = result.winner
+    others = [as_fix(c) for t, c in best.items() if t != w.traversal]
+    return assess_support(as_fix(w), others)
+
+
+def withheld(loc: Located) -> Located:
+    """An extrapolated fix answered as a no-fix (``on_extrapolated="no_fix"``); the
+    support says why."""
+    assert loc.support is not None
+    reason = "extrapolated: " + str(loc.support.evidence()["summary"])
+    result = replace(loc.result, status="no_fix", winner=None, reason=reason)
+    return replace(loc, result=result, gaussian=None, gmm=None)
 
 
 def _apply_heading_hint(result: LocalizationResult, hint: float, floor: int) -> LocalizationResult:
@@ -117,6 +173,13 @@ def _apply_heading_hint(result: LocalizationResult, hint: float, floor: int) -> 
         return replace(result, status="ok", winner=keep[0], candidates=keep, reason=None)
     reason = result.reason or "no verified candidate faces within 60 degrees of the heading hint"
     return replace(result, status="no_fix", winner=None, candidates=keep, reason=reason)
+
+
+def support_dict(support: Support | None) -> dict[str, Any] | None:
+    """``{"status": "supported" | "extrapolated", "evidence": {...}}``, or None (no fix)."""
+    if support is None:
+        return None
+    return {"status": support.status, "evidence": support.evidence()}
 
 
 def uncertainty_dict(u: Uncertainty | None) -> dict[str, Any] | None:
@@ -149,6 +212,7 @@ def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:
     out["timings_ms"] = loc.timings_ms
     out["error_model_version"] = loc.error_model_version
     out["condition"] = {"estimated": loc.condition, "probabilities": loc.condition_probabilities}
+    out["support"] = support_dict(loc.support)
     g, m = loc.gaussian, loc.gmm
     if g is None:
         out["uncertainty"] = None

@@ -69,6 +69,10 @@ class LocalizerConfig:
         MNN cosine floor (None: the preset's).
     n_verify
         Candidates (most putative matches first) that go through MAGSAC++.
+    verify_each_traversal
+        Also verify each traversal's candidate with the most putative matches, so every
+        traversal that can has a verified fix: the support flag compares them
+        (``app/domain/error_model/support.py``).
     min_putative
         Candidates with fewer putative matches are not verified (cannot reach
         ``min_inliers`` anyway once below it).
@@ -80,6 +84,7 @@ class LocalizerConfig:
     min_inliers: int | None = None
     match_threshold: float | None = None
     n_verify: int = 5
+    verify_each_traversal: bool = True
     min_putative: int = 16
     ransac_threshold_px: float = 1.0  # tighter than 2 px: sharper peak at the true place
     ransac_confidence: float = 0.999
@@ -333,6 +338,12 @@ class Localizer:
         chosen = [
             i for i in order[: self.config.n_verify] if len(matches[i]) >= self.config.min_putative
         ]
+        if self.config.verify_each_traversal:  # each traversal's best by putative count
+            have = {hits[i].traversal for i in chosen}
+            for i in order[self.config.n_verify :]:
+                if hits[i].traversal not in have and len(matches[i]) >= self.config.min_putative:
+                    chosen.append(i)
+                    have.add(hits[i].traversal)
 
         def run(i: int) -> int:
             h, m = hits[i], matches[i]

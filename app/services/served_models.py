@@ -45,6 +45,10 @@ class ErrorModelSet:
             clf = ConditionClassifier.from_dict(store.read_json(version, "condition.json"))
         return cls(version, models, clf, meta)
 
+    def traversal_conditions(self) -> dict[str, str]:
+        """Each modelled traversal's condition ("" when its model does not say)."""
+        return {t: m.condition or "" for t, m in self.models.items()}
+
     def estimate_condition(self, image: npt.NDArray[Any]) -> tuple[str | None, dict[str, float]]:
         """The query's likely condition (and class probabilities) from its pixels."""
         if self.classifier is None:

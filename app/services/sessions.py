@@ -183,6 +183,7 @@ class SessionService:
                         "posterior": None,
                         "update": None,
                         "fix": fix,
+                        "support": None if fix is None else fix.get("support"),
                         "restarted": False,
                         "heading_known": False,
                     }
@@ -307,4 +308,6 @@ def summarize(
         },
         "restarted": restarted,
         "fix": fix,
+        # the fused fix's support flag (None for a client's own fix or a no-fix)
+        "support": None if fix is None else fix.get("support"),
     }

@@ -54,7 +54,12 @@ def test_localize_a_map_image(client: TestClient, gardens_point_map: Path) -> No
         d["timings_ms"]
     )
     assert d["condition"]["estimated"] == "day"
+    # day_right and night_right share the place's position: the fixes agree
+    assert d["support"]["status"] == "supported"
+    assert d["support"]["evidence"]["cue"] == "per-traversal fixes"
     metrics = client.get("/metrics").text
+    assert 'credloc_fix_support_total{status="supported"}' in metrics
+    assert "credloc_extrapolated_fraction" in metrics
     assert (
         'credloc_localizations_total{status="ok"}' in metrics and "credloc_n_kpm_bucket" in metrics
     )
@@ -165,6 +170,7 @@ def test_not_multipart(client: TestClient) -> None:
         ({"levels": "0.68,nan"}, "(0, 1)"),
         ({"radius": "inf"}, "finite"),
         ({"heading": "nan"}, "finite"),
+        ({"on_extrapolated": "maybe"}, "on_extrapolated"),
     ],
     ids=[
         "level-range",
@@ -175,6 +181,7 @@ def test_not_multipart(client: TestClient) -> None:
         "level-nan",
         "radius-inf",
         "heading-nan",
+        "on-extrapolated",
     ],
 )
 def test_invalid_parameters(

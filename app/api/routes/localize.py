@@ -22,6 +22,11 @@ EXAMPLE = {
                     "bounds_m": {"0.68": 0.9, "0.95": 2.1, "0.997": 7.5},
                     "gmm": [{"weight": 0.9, "mean": [0.1, 0.0], "covariance": [[0.5, 0.0], [0.0, 0.2]]}]},
     "error_model_version": "v20261213T012200Z-3fa2c1",
+    "support": {"status": "supported", "evidence": {"cue": "per-traversal fixes", "level": 0.997,
+                "votes": [{"condition": "night", "traversal": "night_1", "n_kpm": 64,
+                           "offset_m": [0.4, -0.2], "distance_m": 0.45, "mahalanobis2": 0.8,
+                           "agrees": True}],
+                "disagreeing": 0, "voting_conditions": 1, "summary": "0 of 1 ..."}},
     "timings_ms": {"decode": 3.1, "extract": 82.0, "retrieve": 0.4, "match": 9.8, "verify": 12.5,
                    "uncertainty": 0.1, "total": 108.4},
 }  # fmt: skip
@@ -47,13 +52,19 @@ async def localize(
         float | None,
         Form(allow_inf_nan=False, description="heading hint (rad): ignore map images facing away"),
     ] = None,
+    on_extrapolated: Annotated[
+        Literal["widen", "no_fix"],
+        Form(description="a fix of a kind the map has not seen: widen its regions, or no_fix"),
+    ] = "widen",
 ) -> dict[str, Any]:
     """Localize one image: position, matched image, n_kpm and its bin, covariance, bounds, mixture."""
     require_multipart(request.headers.get("content-type"))
     data = await read_image(image, settings.limits.content_types)
     lv = parse_levels(levels, DEFAULT_LEVELS)
     runtime.maybe_follow_current()
-    located = await run_in_threadpool(locate_checked, runtime.locate, data, lv, radius, heading)
+    located = await run_in_threadpool(
+        locate_checked, runtime.locate, data, lv, radius, heading, on_extrapolated
+    )
     request.app.state.metrics.observe_located(located)
     origin = runtime.bundle.manifest.geodetic_origin
     return shape_reply(located_to_dict(located, model), model, origin)

@@ -25,6 +25,7 @@ from app.api.schemas import (
 from app.api.uploads import locate_checked, read_image, require_multipart
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
+from app.services.fixes import DEFAULT_LEVELS
 from app.storage.sessions import SessionRecord
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
@@ -141,7 +142,8 @@ def process_frame(
     from app.services.fixes import located_to_dict
 
     record = sessions.get(session_id)
-    located = locate_checked(runtime.locate, data)
+    on_extrapolated = record.options.get("on_extrapolated") or "widen"
+    located = locate_checked(runtime.locate, data, DEFAULT_LEVELS, None, None, on_extrapolated)
     fix = located_to_dict(located)
     m = frame_measurement(located, record.filter, record.options.get("model"), timestamp)
     heading = located.result.winner.pose.heading if located.result.winner else None
