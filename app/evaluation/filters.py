@@ -1,7 +1,10 @@
 """The paper's filter evaluation (Table II): d_err and covariance credibility.
 
 Held-out query traversals are localized against the remaining database traversals
-(``crossval.query_run``, cached) and run in time order through four filters:
+(the winner of their cached pair runs, ``crossval.winner_run``; a corrupted run through
+``crossval.query_run``) and run in time order through four filters; a clean run's
+fixes carry their support flag and the model methods take extrapolated fixes widened,
+as the service serves them:
 
 1. ``baseline+spf``: SPF with one constant covariance per condition, tuned on
    validation data (leave-one-out runs inside the database: the scale of the
@@ -24,7 +27,7 @@ Gaussian, highest-density region for a mixture).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -34,6 +37,7 @@ import numpy.typing as npt
 
 from app.domain.calibration.metrics import block_length, bootstrap_mean_ci
 from app.domain.error_model.config import ErrorModelConfig
+from app.domain.error_model.support import Support, widen_gaussian, widen_gmm
 from app.domain.filters import (
     FILTER_PRESETS,
     RESTART_AFTER,
@@ -44,7 +48,7 @@ from app.domain.filters import (
 )
 from app.domain.filters.credibility import belief_position, credible_level
 from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
-from app.pipeline.crossval import QueryRun, ego_error
+from app.pipeline.crossval import QueryRun, ego_error, winner_run
 from app.pipeline.modelbuild import (
     BOOTSTRAP_BLOCK_S,
     Workspace,
@@ -52,6 +56,7 @@ from app.pipeline.modelbuild import (
     fit_condition_classifier,
     fit_models,
 )
+from app.pipeline.support import run_support
 from app.storage.bundle import open_bundle
 
 log = logging.getLogger("credloc.eval_filters")
@@ -181,8 +186,13 @@ def _or_inf(x: float | None) -> float:
 def ws_query_run(
     ws: Workspace, query: str, database: Sequence[str], corrupt: Any = None
 ) -> QueryRun:
+    """``query`` against ``database``: the winner of its (cached) pair runs, what the
+    service's per-traversal verification answers and the calibration evaluation
+    scores; a corrupted run is localized again (its corrupted frames re-extracted)."""
     from app.pipeline.crossval import query_run
 
+    if corrupt is None:
+        return winner_run(ws.pair_runs(query, database))
     return query_run(ws.localizer, ws.cache_dir, query, database, corrupt, ws.workers)
 
 
@@ -234,17 +244,39 @@ def model_noise(
     conditions: Sequence[str | None],
     kind: str,
     persistent: bool = True,
+    support: Mapping[int, Support] | None = None,
 ) -> NoiseFn:
     """Each fix's error from its matched traversal's model; ``persistent`` False drops
-    the persistent fraction (every fix independent, as in the paper)."""
+    the persistent fraction (every fix independent, as in the paper). A frame whose
+    ``support`` is extrapolated gets the widened answer, as the service serves it."""
 
     def noise(i: int) -> tuple[Gaussian, GaussianMixture | None, float]:
         model = models[str(run.match_traversal[i])]
         u = model.predict(int(run.n_kpm[i]), float(run.match_heading[i]), kind=kind,
                           group=model.group_for(conditions[i]))  # fmt: skip
+        s = (support or {}).get(i)
+        if s is not None and s.extrapolated:
+            u = widen_gaussian(u, s) if kind == "gaussian" else widen_gmm(u, s)
         return u.as_gaussian(), u.mixture, u.persistent_fraction if persistent else 0.0
 
     return noise
+
+
+def frame_support(
+    ws: Workspace, run: QueryRun, models: dict[str, Any], query: str,
+    database: Sequence[str], conditions: Sequence[str],
+) -> dict[int, Support]:  # fmt: skip
+    """Support of each fixed frame of a clean run built from its pair runs, by frame,
+    with the other traversals' fixes rotated into the map frame (the filters' frame)."""
+    pairs = ws.pair_runs(query, database)
+    sup = run_support(models, pairs, ws.conditions, list(conditions))
+    out = {}
+    for i, s in zip(np.flatnonzero(run.ok), sup.supports, strict=True):
+        R = rotation(float(run.match_heading[i]))  # votes are in the winner's ego frame
+        votes = tuple(replace(v, offset=R @ v.offset, covariance=R @ v.covariance @ R.T)
+                      for v in s.votes)  # fmt: skip
+        out[int(i)] = replace(s, votes=votes)
+    return out
 
 
 def evaluate_filters(
@@ -278,18 +310,21 @@ def evaluate_filters(
     report: dict[str, Any] = {}
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
     for q in queries:
+        est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
+        support: dict[int, Support] = {}
         run = ws_query_run(ws, q, database, _corruption(bundle, q, corrupt, seed))
+        if corrupt is None:  # each fix's support flag from the same pair runs
+            support = frame_support(ws, run, models, q, database, list(est))
         spf_cfg = replace(motion_preset(run), reject_outliers=reject_outliers,
                           restart_after=restart_after)  # fmt: skip
-        est = clf.predict(condition_statistics(bundle, q, ws.cache_dir))
         cov_c, mix_c = tune_constant_cov(ws, database, bundle.info(q).condition, spf_cfg)
         # (noise, GSF?, method): the four methods, then the two model methods with every
         # fix independent (the paper's filters)
         specs = [
             (constant_noise(run, cov_c, None), False, METHODS[0]),
-            (model_noise(run, models, est, "gaussian"), False, METHODS[1]),
+            (model_noise(run, models, est, "gaussian", support=support), False, METHODS[1]),
             (constant_noise(run, cov_c, mix_c), True, METHODS[2]),
-            (model_noise(run, models, est, "gmm"), True, METHODS[3]),
+            (model_noise(run, models, est, "gmm", support=support), True, METHODS[3]),
             (model_noise(run, models, est, "gaussian", persistent=False), False, INDEPENDENT[0]),
             (model_noise(run, models, est, "gmm", persistent=False), True, INDEPENDENT[1]),
         ]
@@ -308,6 +343,9 @@ def evaluate_filters(
             for r in runs
         }
         report[q]["measurement"] = _measurement_stats(run)
+        report[q]["measurement"]["extrapolated_fraction"] = (
+            float(np.mean([v.extrapolated for v in support.values()])) if support else None
+        )
         tracks[q] = (run, runs)
     if out_dir is not None:
         from app.evaluation.filter_report import write_filter_artifacts
