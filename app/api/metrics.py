@@ -11,7 +11,7 @@ from fastapi import FastAPI, Request, Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
-STAGES = ("decode", "extract", "retrieve", "match", "verify", "uncertainty", "filter")
+STAGES = ("decode", "extract", "retrieve", "read", "match", "verify", "uncertainty", "filter")
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1, 2.5, 5)
 SUPPORT_WINDOW = 500  # fixes behind the extrapolated-fraction gauge
 _NKPM_BUCKETS = (5, 10, 15, 20, 30, 50, 75, 100, 150, 200, 300, 400, 600, 800, 1000)
@@ -67,6 +67,11 @@ class Metrics:
         self.ws_overflow = Counter(
             "credloc_ws_overflow_total",
             "WebSocket frames refused because the queue was full",
+            registry=r,
+        )
+        self.idempotent_replays = Counter(
+            "credloc_idempotent_replays_total",
+            "session updates re-sent with an applied Idempotency-Key, answered from the store",
             registry=r,
         )
 

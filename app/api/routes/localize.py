@@ -27,7 +27,7 @@ EXAMPLE = {
                            "offset_m": [0.4, -0.2], "distance_m": 0.45, "mahalanobis2": 0.8,
                            "agrees": True}],
                 "disagreeing": 0, "voting_conditions": 1, "summary": "0 of 1 ..."}},
-    "timings_ms": {"decode": 3.1, "extract": 82.0, "retrieve": 0.4, "match": 9.8, "verify": 12.5,
+    "timings_ms": {"decode": 3.1, "extract": 82.0, "retrieve": 0.4, "read": 0.6, "match": 9.8, "verify": 12.5,
                    "uncertainty": 0.1, "total": 108.4},
 }  # fmt: skip
 
