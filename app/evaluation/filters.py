@@ -351,7 +351,27 @@ def evaluate_filters(
         from app.evaluation.filter_report import write_filter_artifacts
 
         write_filter_artifacts(report, tracks, Path(out_dir), bundle, corrupt)
+    report["across_drives"] = _across_drives(report, tracks, bundle, out_dir, corrupt)
     return report
+
+
+def _across_drives(report: dict[str, Any], tracks: dict[str, Any], bundle: Any,
+                   out_dir: Path | None, corrupt: str | None) -> dict[str, Any]:  # fmt: skip
+    """Pooled over the held-out drives per condition and overall (``filter_fleet``);
+    with ``out_dir``, its table is appended to the markdown and the JSON rewritten."""
+    from app.evaluation.filter_fleet import filter_fleet_markdown, filters_across_drives
+    from app.storage.atomic import atomic_write_json
+
+    conditions = {q: bundle.info(q).condition for q in tracks}
+    blocks = {q: int(report[q][METHODS[0]]["bootstrap_block"]) for q in tracks}
+    fleet = filters_across_drives(tracks, conditions, blocks)
+    if out_dir is not None:  # the files write_filter_artifacts wrote, with the fleet rows
+        tag = corrupt or "clean"
+        md = Path(out_dir) / f"filters_{tag}.md"
+        md.write_text(md.read_text() + "\nAcross drives (every scored frame of each "
+                      "group's held-out drives):\n\n" + filter_fleet_markdown(fleet))  # fmt: skip
+        atomic_write_json(Path(out_dir) / f"filters_{tag}.json", {**report, "across_drives": fleet})
+    return fleet
 
 
 def _measurement_stats(run: QueryRun) -> dict[str, Any]:
