@@ -60,3 +60,14 @@ def test_a_wrong_method_is_405_with_allow(client: TestClient) -> None:
     r = client.put("/v1/sessions")
     assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
     assert set(r.headers["allow"].replace(" ", "").split(",")) == {"POST"}
+
+
+@pytest.mark.parametrize("query", ["=false", "limt=5"], ids=["empty-name", "typo"])
+def test_an_unknown_query_parameter_is_refused(client: TestClient, query: str) -> None:
+    """GET /v1/sessions?=false was answered 200: a parameter the route does not take
+    passed silently (a typo would have run with the default)."""
+    auth = {"Authorization": "Bearer t"}
+    r = client.get(f"/v1/sessions?{query}", headers=auth)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "unknown_query_parameter"
+    assert r.json()["error"]["detail"]["declared"] == ["limit"]
+    assert client.get("/v1/sessions?limit=5", headers=auth).status_code == 200
