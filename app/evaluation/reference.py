@@ -20,7 +20,9 @@ the same population, holding everything else as observed:
 
 The distribution of the pooled ECE over draws (per condition and over all drives, per
 model kind) is reported; its 80th percentile is ``reference_ece_p80``. Cached beside
-the pair runs (a draw refits every model: seconds each on the 700-frame fleet).
+the pair runs in chunks of ``CHUNK`` draws (a draw refits every model: seconds each on
+the 700-frame fleet), each draw seeded by (seed, its number): a rerun or a larger N
+computes only the chunks it lacks, and two processes can share one run.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,7 +49,8 @@ from app.storage.atomic import atomic_write_json
 
 log = logging.getLogger("credloc.reference")
 MIN_PAIR_FIXES = 20
-REFERENCE_VERSION = 1
+REFERENCE_VERSION = 2
+CHUNK = 10  # draws per cache file: a killed run loses at most this many
 
 
 def pair_medians(records: ErrorRecords) -> dict[tuple[str, str], tuple[npt.NDArray, int]]:
@@ -137,13 +141,11 @@ def finite_map_reference(
     conditions: Mapping[str, str],
     draws: int,
     seed: int = 0,
+    reverse: bool = False,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """``{group: {kind: {"p10", "median", "p80", "p90", "draws"}}}`` of the pooled ECE of
     the drives in ``runs`` under models refitted on ``draws`` redrawn maps (cached)."""
-    key = _key(ws, runs, database, config, draws, seed)
-    path = ws.cache_dir / f"reference__{key}.json"
-    if path.is_file():
-        return dict(json.loads(path.read_text())["reference"])
+    key = _key(ws, runs, database, config, seed)
     fit_records = ws.pair_records(database, source=config.records)
     all_pairs = ws.pair_records(database, source="pairs")
     drive_records = {q: r.records for q, r in runs.items()}
@@ -152,30 +154,56 @@ def finite_map_reference(
     names = sorted(dev)
     # too few pairs to see a population (tiny maps): nothing to redraw, every draw alike
     sigma = np.cov(np.array([dev[t] for t in names]).T) if len(names) > 2 else np.zeros((2, 2))
-    groups = drive_groups(conditions)
-    kinds = next(iter(runs.values())).scores.keys()
-    eces: dict[str, dict[str, list[float]]] = {g: {k: [] for k in kinds} for g in groups}
-    rng = np.random.default_rng(seed)
     chol = np.linalg.cholesky(sigma + 1e-12 * np.eye(2))
-    for d in range(draws):
+    groups = drive_groups(conditions)
+    kinds = list(next(iter(runs.values())).scores.keys())
+
+    def one_draw(d: int) -> dict[str, dict[str, float]]:
+        rng = np.random.default_rng([seed, d])  # draw d is the same in any run
         change = {t: chol @ rng.normal(size=2) - dev[t] for t in names}
         models = fit_models(shifted(fit_records, change), config, database)
         moved = {q: shifted(r, change) for q, r in drive_records.items()}
+        out: dict[str, dict[str, float]] = {g: {} for g in groups}
         for kind in kinds:
             scores = {q: score_records(models, moved[q], kind=kind) for q in moved}
             for g, qs in groups.items():
-                eces[g][kind].append(
-                    expected_calibration_error(pooled_scores([scores[q] for q in qs]))
-                )
-        if (d + 1) % 10 == 0:
-            log.info("finite-map reference: %d / %d draws", d + 1, draws)
-    out = {g: {k: _quantiles(v) for k, v in by.items()} for g, by in eces.items()}
+                out[g][kind] = expected_calibration_error(pooled_scores([scores[q] for q in qs]))
+        return out
+
+    chunks = [_chunk(ws.cache_dir, key, c, draws, one_draw) for c in _chunk_order(draws, reverse)]
+    per_draw = [d for chunk in sorted(chunks, key=lambda c: c[0]) for d in chunk[1]]
+    out = {g: {k: _quantiles([d[g][k] for d in per_draw]) for k in kinds} for g in groups}
     meta = {"sigma_m2": sigma.tolist(), "traversals": len(names), "pairs": len(medians)}
     for by in out.values():
         for figs in by.values():
             figs["population"] = meta
-    atomic_write_json(path, {"version": REFERENCE_VERSION, "reference": out})
     return out
+
+
+def _chunk_order(draws: int, reverse: bool) -> list[int]:
+    """Chunk numbers to compute; ``reverse`` walks them from the end, so a second process
+    can share the work (each reads the chunks the other has written)."""
+    order = list(range(-(-draws // CHUNK)))
+    return order[::-1] if reverse else order
+
+
+def _chunk(
+    cache: Path,
+    key: str,
+    c: int,
+    draws: int,
+    one_draw: Callable[[int], dict[str, dict[str, float]]],
+) -> tuple[int, list[dict[str, dict[str, float]]]]:
+    """Draws c*CHUNK up to min((c+1)*CHUNK, draws): those cached, the rest computed."""
+    path = cache / f"reference__{key}__{c:04d}.json"
+    start, stop = c * CHUNK, min((c + 1) * CHUNK, draws)
+    have = list(json.loads(path.read_text())["draws"]) if path.is_file() else []
+    if start + len(have) >= stop:
+        return c, have[: stop - start]
+    values = have + [one_draw(d) for d in range(start + len(have), stop)]
+    atomic_write_json(path, {"version": REFERENCE_VERSION, "draws": values})
+    log.info("finite-map reference: draws %d-%d of %d done", start, stop - 1, draws)
+    return c, values
 
 
 def _quantiles(values: Sequence[float]) -> dict[str, Any]:
@@ -190,9 +218,8 @@ def _key(
     runs: Mapping[str, HeldoutRun],
     database: Sequence[str],
     config: ErrorModelConfig,
-    draws: int,
     seed: int,
 ) -> str:
     payload = {"v": REFERENCE_VERSION, "db": sorted(database), "queries": sorted(runs),
-               "config": config.to_dict(), "draws": draws, "seed": seed}  # fmt: skip
+               "config": config.to_dict(), "seed": seed}  # fmt: skip
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
