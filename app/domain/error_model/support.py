@@ -84,7 +84,7 @@ class SupportVote:
             "offset_m": [float(v) for v in self.offset],
             "distance_m": float(np.hypot(*self.offset)),
             "mahalanobis2": float(self.mahalanobis2),
-            "agrees": self.agrees,
+            "agrees": bool(self.agrees),
         }
 
 
@@ -116,7 +116,7 @@ class Support:
             )
         return {
             "cue": "per-traversal fixes",
-            "level": self.level,
+            "level": float(self.level),
             "votes": [v.to_dict() for v in self.votes],
             "disagreeing": k,
             "voting_conditions": n,
@@ -143,7 +143,7 @@ def assess_support(
         d = np.asarray(f.xy, float) - np.asarray(winner.xy, float)
         cov = np.asarray(winner.covariance, float) + np.asarray(f.covariance, float)
         m2 = float(d @ np.linalg.solve(cov, d))
-        votes.append(SupportVote(c, f.traversal, int(f.n_kpm), d, m2, m2 <= limit,
+        votes.append(SupportVote(c, f.traversal, int(f.n_kpm), d, m2, bool(m2 <= limit),
                                  np.asarray(f.covariance, float)))  # fmt: skip
     k = sum(not v.agrees for v in votes)
     status = EXTRAPOLATED if k > len(votes) - k else SUPPORTED
