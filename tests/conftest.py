@@ -18,6 +18,15 @@ SHARED_DATA = (REPO / ".." / "shared" / "data").resolve()
 GARDENS_POINT = SHARED_DATA / "gardens_point"
 
 
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    from tests.figures import FIGURES
+
+    if FIGURES:
+        terminalreporter.section("figures (measured, not asserted)")
+        for line in FIGURES:
+            terminalreporter.write_line(line)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)

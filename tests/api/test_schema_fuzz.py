@@ -15,6 +15,7 @@ it found are in ``tests/api/test_fuzz_findings.py``).
 from __future__ import annotations
 
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ from schemathesis.specs.openapi.checks import (
 
 from app.config import RateLimitSettings, Settings
 from app.main import create_app
+from tests.figures import FIGURES, report
 
 pytestmark = pytest.mark.fuzz
 
@@ -156,8 +158,15 @@ def _fuzz(operation: Any, mode: GenerationMode, n: int) -> None:
     run()
 
 
-def test_every_operation(api_schema: schemathesis.BaseSchema) -> None:
+def _requests(app: FastAPI) -> int:
+    """Requests the app has answered so far (its own ``credloc_requests_total``)."""
+    return int(sum(s.value for m in app.state.metrics.requests.collect() for s in m.samples
+                   if s.name == "credloc_requests_total"))  # fmt: skip
+
+
+def test_every_operation(api_schema: schemathesis.BaseSchema, fuzz_app: FastAPI) -> None:
     """Valid and invalid requests to each operation; every failure is reported."""
+    before, t0 = _requests(fuzz_app), time.perf_counter()
     failures = []
     labels = []
     for result in api_schema.get_all_operations():
@@ -171,11 +180,14 @@ def test_every_operation(api_schema: schemathesis.BaseSchema) -> None:
                 pass  # no invalid request exists (no parameters, or only free strings)
             except Exception as exc:  # noqa: BLE001 - collect them all, then fail
                 failures.append(f"{operation.label} ({mode.value}): {exc}"[:3000])
+    report(f"schema fuzzing, every operation: {_requests(fuzz_app) - before} requests to "
+           f"{len(labels)} operations in {time.perf_counter() - t0:.0f} s")  # fmt: skip
     assert len(labels) >= 14, labels
     assert not failures, "\n\n".join(failures)
 
 
-def test_stateful_sequences(api_schema: schemathesis.BaseSchema) -> None:
+def test_stateful_sequences(api_schema: schemathesis.BaseSchema, fuzz_app: FastAPI) -> None:
+    before, t0 = _requests(fuzz_app), time.perf_counter()
     machine = api_schema.exclude(path_regex="/rebuild$").as_state_machine()
 
     class Sequences(machine):  # type: ignore[misc, valid-type]
@@ -186,6 +198,10 @@ def test_stateful_sequences(api_schema: schemathesis.BaseSchema) -> None:
             case.validate_response(response, checks=_checks(case))
 
     Sequences.run(settings=settings(FUZZ, max_examples=50, stateful_step_count=8))
+    report(
+        f"schema fuzzing, stateful sequences along the links: "
+        f"{_requests(fuzz_app) - before} requests in {time.perf_counter() - t0:.0f} s"
+    )
 
 
 def test_the_fuzzing_sent_enough_requests_and_no_server_error(fuzz_app: FastAPI) -> None:
@@ -199,8 +215,8 @@ def test_the_fuzzing_sent_enough_requests_and_no_server_error(fuzz_app: FastAPI)
                 by = routes.setdefault(f"{sample.labels['method']} {sample.labels['route']}", {})
                 by[status] = by.get(status, 0) + int(sample.value)
     total = sum(counts.values())
-    print(f"schema fuzzing: {total:.0f} requests, by status {dict(sorted(counts.items()))}")
+    report(f"schema fuzzing: {total:.0f} requests, by status {dict(sorted(counts.items()))}")
     for route, by in sorted(routes.items()):
-        print(f"  {route}: {dict(sorted(by.items()))}")
+        FIGURES.append(f"  {route}: {dict(sorted(by.items()))}")
     assert total >= MIN_REQUESTS
     assert not any(s.startswith("5") for s in counts), counts

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.figures import report
+
 PATH = Path(__file__).resolve().parents[2] / "bench" / "fleet_load.py"
 
 
@@ -39,6 +41,12 @@ def test_a_replica_killed_under_load_loses_and_duplicates_nothing(
     result = fleet.main(["--map", str(sim_tiny_map), "--vehicles", "10", "--duration", "30",
                          "--faults", "replica", "--frame-every", "10", "--workdir", str(tmp_path)])  # fmt: skip
     check, stats = result["check"], result["stats"]
+    routes = ", ".join(f"{k} p50 {r['p50_ms']:.0f} / p99 {r['p99_ms']:.0f} ms"
+                       for k, r in stats["routes"].items())  # fmt: skip
+    report(
+        f"fleet load (10 vehicles, 30 s, replica SIGKILL): {stats['requests']} requests, "
+        f"{check['acknowledged']} acknowledged, errors {stats['errors']}; {routes}"
+    )
     assert [f["fault"] for f in stats["faults"]] == ["replica"]
     assert check["sessions"] == 10 and check["acknowledged"] >= 50, check
     assert check["lost"] == 0 and check["applied_twice"] == 0, check["problems"]
