@@ -3,13 +3,16 @@ the request it sent. The app runs on the tiny simulated map."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 
+from app.api.routes.session_events import sse
 from app.config import Settings
 from app.main import create_app
+from tests.api.console.schema_paths import validator
 
 
 @pytest.fixture(scope="module")
@@ -60,3 +63,37 @@ def test_a_wrong_method_is_405_with_allow(client: TestClient) -> None:
     r = client.put("/v1/sessions")
     assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
     assert set(r.headers["allow"].replace(" ", "").split(",")) == {"POST"}
+
+
+def _parse_sse(text: str) -> list[dict[str, str]]:
+    """Events of a text/event-stream body as a client reads them (fields by name)."""
+    events = []
+    for block in text.strip().split("\n\n"):
+        fields = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line)
+        if "data" in fields:
+            events.append(fields)
+    return events
+
+
+def test_the_event_stream_schema_describes_each_event(client: TestClient) -> None:
+    """ST108: the stream was declared ``{"type": "string"}``, which Schemathesis reads as
+    each event's schema (OpenAPI before 3.2), so every event violated it. It is declared
+    per event now (itemSchema): an update's data is a SessionEvent, a closed one's the
+    reason; the events the route sends validate against it."""
+    doc = client.get("/openapi.json").json()
+    content = doc["paths"]["/v1/sessions/{session_id}/events"]["get"]["responses"]["200"]
+    item = content["content"]["text/event-stream"]["itemSchema"]
+    sid = client.post("/v1/sessions", json={"vehicle_id": "sse"}).json()["id"]
+    assert client.post(f"/v1/sessions/{sid}/fixes", json=_fix()).status_code == 200
+    update = client.app.state.sessions.events(sid)[0]  # type: ignore[attr-defined]
+    body = sse("update", update, update["revision"]) + sse("closed", {"code": "c", "message": "m"})
+    events = _parse_sse("retry: 2000\n\n" + body)
+    assert [e["event"] for e in events] == ["update", "closed"]
+    item_validator = validator(doc, item)
+    for event, branch in zip(events, item["oneOf"], strict=True):
+        assert item_validator.is_valid(event), event
+        data = validator(doc, branch["properties"]["data"]["contentSchema"])
+        assert data.is_valid(json.loads(event["data"])), event["data"]
+    assert not validator(doc, item["oneOf"][1]["properties"]["data"]["contentSchema"]).is_valid(
+        {"revision": 1}
+    )

@@ -29,6 +29,7 @@ from hypothesis import strategies as st
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
+from schemathesis.core.parameters import ParameterLocation
 from schemathesis.specs.openapi.checks import (
     allow_header_conformance,
     content_type_conformance,
@@ -149,11 +150,19 @@ def _with_image(case: schemathesis.Case, image: bytes) -> schemathesis.Case:
     return case
 
 
+def _auth(case: schemathesis.Case) -> dict[str, str]:
+    """The admin token, unless the case's headers are the invalid part: the bearer scheme
+    is a required Authorization header to Schemathesis, and sending the token over a case
+    that left it out would make a refused request look accepted."""
+    headers = case.meta.components.get(ParameterLocation.HEADER) if case.meta else None
+    return {} if headers is not None and headers.mode.is_negative else AUTH
+
+
 def _fuzz(operation: Any, mode: GenerationMode, n: int) -> None:
     @settings(FUZZ, max_examples=n)
     @given(case=operation.as_strategy(generation_mode=mode))
     def run(case: schemathesis.Case) -> None:
-        case.call_and_validate(headers=AUTH, checks=_checks(case))
+        case.call_and_validate(headers=_auth(case), checks=_checks(case))
 
     run()
 
@@ -192,7 +201,7 @@ def test_stateful_sequences(api_schema: schemathesis.BaseSchema, fuzz_app: FastA
 
     class Sequences(machine):  # type: ignore[misc, valid-type]
         def get_call_kwargs(self, case: schemathesis.Case) -> dict:
-            return {"headers": AUTH}
+            return {"headers": _auth(case)}
 
         def validate_response(self, response, case, **kwargs) -> None:  # type: ignore[no-untyped-def]
             case.validate_response(response, checks=_checks(case))

@@ -22,10 +22,51 @@ from app.storage.session_feed import GAP
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 KEEPALIVE_S = 15.0
-# an event stream is text; each event's data is a SessionEvent (OpenAPI 3.1 has no
-# field for that: x-sse-data names it, and response_model puts it in the components)
+# An event stream is described per event, as OpenAPI 3.2's itemSchema does (3.1 has no
+# field for it; Schemathesis reads itemSchema in 3.1 too, and `schema` beside it as the
+# whole stream, a list of events): an `update` event's data is a SessionEvent as JSON, a
+# `closed` one's the reason. x-sse-data names the update's data
+# for the console's schema check; response_model puts SessionEvent in the components.
+_JSON = {"type": "string", "contentMediaType": "application/json"}
 EVENT_CONTENT = {
-    "schema": {"type": "string"},
+    "schema": {"type": "array", "description": "the stream, read as its events (itemSchema)"},
+    "itemSchema": {
+        "type": "object",
+        "required": ["event", "data"],
+        "properties": {
+            "id": {"type": "string", "description": "the update's revision"},
+            "retry": {"type": "integer", "minimum": 0},
+            "event": {"enum": ["update", "closed"]},
+            "data": _JSON,
+        },
+        "oneOf": [
+            {
+                "properties": {
+                    "event": {"const": "update"},
+                    "data": {
+                        **_JSON,
+                        "contentSchema": {"$ref": "#/components/schemas/SessionEvent"},
+                    },
+                }
+            },
+            {
+                "properties": {
+                    "event": {"const": "closed"},
+                    "data": {
+                        **_JSON,
+                        "contentSchema": {
+                            "type": "object",
+                            "required": ["code", "message"],
+                            "properties": {
+                                "code": {"type": "string"},
+                                "message": {"type": "string"},
+                            },
+                        },
+                    },
+                }
+            },
+        ],
+    },
     "x-sse-data": {"$ref": "#/components/schemas/SessionEvent"},
 }
 
