@@ -15,8 +15,10 @@ Loopback only; each step lasts ``--seconds``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -24,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 import httpx
+import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -68,6 +71,28 @@ def parse(out: str) -> dict[str, float]:
     return got
 
 
+def server_cpu_s(cluster: Cluster) -> dict[str, float]:
+    """CPU seconds used so far by the replicas, Redis and nginx (with their children).
+
+    Beside wall-clock rates on a shared machine, CPU per fix is the load-robust figure:
+    ``cores / (CPU s per fix)`` is the rate the same code reaches on idle cores.
+    """
+    procs = {"replicas": list(cluster.replicas), "redis": [cluster.redis], "nginx": [cluster.nginx]}
+    out = {}
+    for name, popens in procs.items():
+        total = 0.0
+        for popen in popens:
+            if popen is None or popen.poll() is not None:
+                continue
+            root = psutil.Process(popen.pid)
+            for p in [root, *root.children(recursive=True)]:
+                with contextlib.suppress(psutil.Error):
+                    t = p.cpu_times()
+                    total += t.user + t.system
+        out[name] = total
+    return out
+
+
 def sweep(cluster: Cluster, connections: list[int], seconds: float, workdir: Path) -> list[dict]:
     rows = []
     for c in connections:
@@ -77,12 +102,21 @@ def sweep(cluster: Cluster, connections: list[int], seconds: float, workdir: Pat
                     for i in range(c)]  # fmt: skip
         script = workdir / f"fixes-{c}.lua"
         script.write_text(LUA % ",".join(f'"{s}"' for s in sids))
+        cpu0, wrk0 = server_cpu_s(cluster), resource.getrusage(resource.RUSAGE_CHILDREN)
         out = subprocess.run(
             ["wrk", "-t", str(c), "-c", str(c), "-d", f"{seconds:g}s", "--latency", "-s",
              str(script), cluster.url],
             capture_output=True, text=True, check=True,
         ).stdout  # fmt: skip
-        rows.append({"connections": c, **parse(out)})
+        cpu1, wrk1 = server_cpu_s(cluster), resource.getrusage(resource.RUSAGE_CHILDREN)
+        row = {"connections": c, **parse(out), "load": os.getloadavg()[0]}
+        fixes = max(1.0, row["rps"] * seconds)
+        for name in cpu0:
+            row[f"{name}_cpu_ms"] = 1000 * (cpu1[name] - cpu0[name]) / fixes
+        row["wrk_cpu_ms"] = (
+            1000 * (wrk1.ru_utime + wrk1.ru_stime - wrk0.ru_utime - wrk0.ru_stime) / fixes
+        )
+        rows.append(row)
         print(f"  {c} connections: {rows[-1]}", flush=True)
     return rows
 
@@ -95,11 +129,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--connections", default="1,2,4,8,16")
     p.add_argument("--p99-ms", type=float, default=50.0)
+    p.add_argument(
+        "--torch-threads", type=int, default=None, help="per replica (default: the app's)"
+    )
     args = p.parse_args(argv)
     if shutil.which("wrk") is None:
         p.error("wrk is not installed (apt-get install wrk)")
     workdir = Path(tempfile.mkdtemp(prefix="credloc-wrk-"))
-    cluster = Cluster(args.map, workdir)
+    # one wrk connection sends far over a vehicle's 50/s: the limiter stays in the path
+    # (its cost is measured) with a budget no connection reaches
+    limits = {
+        "CREDLOC_RATE_LIMIT__REQUESTS_PER_S": "1000000",
+        "CREDLOC_RATE_LIMIT__BURST": "1000000",
+    }
+    if args.torch_threads:
+        limits["CREDLOC_LOCALIZER__TORCH_THREADS"] = str(args.torch_threads)
+    cluster = Cluster(args.map, workdir, env=limits)
     cluster.start()
     try:
         rows = sweep(cluster, [int(c) for c in args.connections.split(",")], args.seconds, workdir)
@@ -107,11 +152,23 @@ def main(argv: list[str] | None = None) -> list[dict]:
         cluster.stop()
     print(f"\nfixes through nginx -> 2 replicas -> redis, {args.seconds:g} s per step; "
           f"load {os.getloadavg()[0]:.1f} at the end\n")  # fmt: skip
-    print("| connections | fixes/s | p50 ms | p99 ms | non-2xx | socket errors |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print(
+        "| connections | fixes/s | p50 ms | p99 ms | non-2xx | socket errors | CPU ms per fix: "
+        "replicas + redis + nginx (wrk) | load |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
+        server = r["replicas_cpu_ms"] + r["redis_cpu_ms"] + r["nginx_cpu_ms"]
         print(f"| {r['connections']} | {r['rps']:.0f} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | "
-              f"{r['non_2xx']:.0f} | {r['socket_errors']:.0f} |")  # fmt: skip
+              f"{r['non_2xx']:.0f} | {r['socket_errors']:.0f} | {r['replicas_cpu_ms']:.2f} + "
+              f"{r['redis_cpu_ms']:.2f} + {r['nginx_cpu_ms']:.2f} = {server:.2f} "
+              f"({r['wrk_cpu_ms']:.2f}) | {r['load']:.1f} |")  # fmt: skip
+    busiest = max(rows, key=lambda r: r["rps"])
+    per_fix = sum(busiest[f"{n}_cpu_ms"] for n in ("replicas", "redis", "nginx", "wrk"))
+    print(
+        f"\nCPU per fix at the busiest step, all processes incl. wrk: {per_fix:.2f} ms; "
+        f"on {os.cpu_count()} idle cores that is at most {1000 * (os.cpu_count() or 1) / per_fix:.0f} fixes/s"
+    )
     ok = [r for r in rows if r["p99_ms"] <= args.p99_ms and r["non_2xx"] == 0]
     best = max(ok, key=lambda r: r["rps"]) if ok else None
     print(f"\nthroughput at p99 <= {args.p99_ms:g} ms: "

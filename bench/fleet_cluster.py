@@ -180,7 +180,7 @@ class Cluster:
             stdout=(self.workdir / f"replica{k}.log").open("ab"), stderr=subprocess.STDOUT,
         )  # fmt: skip
 
-    def wait_ready(self, k: int, timeout: float = 300) -> None:
+    def wait_ready(self, k: int, timeout: float = 900) -> None:
         proc = self.replicas[k]
         wait_port(self.replica_ports[k], timeout, proc)
         deadline = time.monotonic() + timeout

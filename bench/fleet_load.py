@@ -196,15 +196,28 @@ async def fleet(
     return run, vehicles
 
 
-def history(base: str, session_id: str) -> list[dict[str, Any]] | None:
+def history(base: str, session_id: str, tries: int = 6) -> list[dict[str, Any]] | None:
+    """The session's whole history, in pages; None when the session is gone (404).
+
+    A page that times out or meets a proxy error is asked again (a loaded machine can take
+    longer than the timeout for a 500-entry page), so the check never dies on a slow read.
+    """
     entries: list[dict[str, Any]] = []
-    with httpx.Client(base_url=base, timeout=30) as c:
+    with httpx.Client(base_url=base, timeout=60) as c:
         while True:
             after = entries[-1]["revision"] if entries else 0
-            r = c.get(
-                f"/v1/sessions/{session_id}/history",
-                params={"after_revision": after, "limit": 2000},
-            )
+            for attempt in range(tries):
+                try:
+                    r = c.get(
+                        f"/v1/sessions/{session_id}/history",
+                        params={"after_revision": after, "limit": 500},
+                    )
+                    if r.status_code not in RETRY_STATUS:
+                        break
+                except httpx.HTTPError:
+                    if attempt == tries - 1:
+                        raise
+                time.sleep(min(10.0, 0.5 * 2**attempt))
             if r.status_code != 200:
                 return None
             body = r.json()
