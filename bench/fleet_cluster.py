@@ -112,12 +112,16 @@ class Cluster:
     # -- lifecycle --------------------------------------------------------------------
     def start(self) -> None:
         self.workdir.mkdir(parents=True, exist_ok=True)
-        self.start_redis()
-        for k in (0, 1):
-            self.start_replica(k)
-        for k in (0, 1):
-            self.wait_ready(k)
-        self.start_nginx()
+        try:
+            self.start_redis()
+            for k in (0, 1):
+                self.start_replica(k)
+            for k in (0, 1):
+                self.wait_ready(k)
+            self.start_nginx()
+        except BaseException:  # a replica that never got ready must not outlive the bench
+            self.stop()
+            raise
 
     def stop(self) -> None:
         for proc in (self.nginx, *self.replicas, self.redis):
