@@ -29,6 +29,7 @@ from hypothesis import strategies as st
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
+from schemathesis.core.failures import FailureGroup
 from schemathesis.core.parameters import ParameterLocation
 from schemathesis.specs.openapi.checks import (
     allow_header_conformance,
@@ -187,7 +188,7 @@ def test_every_operation(api_schema: schemathesis.BaseSchema, fuzz_app: FastAPI)
                 _fuzz(operation, mode, n)
             except Unsatisfiable:
                 pass  # no invalid request exists (no parameters, or only free strings)
-            except Exception as exc:  # noqa: BLE001 - collect them all, then fail
+            except (Exception, FailureGroup) as exc:  # noqa: BLE001 - collect them all, then fail
                 failures.append(f"{operation.label} ({mode.value}): {exc}"[:3000])
     report(f"schema fuzzing, every operation: {_requests(fuzz_app) - before} requests to "
            f"{len(labels)} operations in {time.perf_counter() - t0:.0f} s")  # fmt: skip
