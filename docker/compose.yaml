@@ -23,6 +23,8 @@ services:
       CREDLOC_MAP_DIR: /data/map
       CREDLOC_SESSION_STORE: redis://redis:6379/0
       CREDLOC_ADMIN_TOKEN: ${CREDLOC_ADMIN_TOKEN:?set an admin token}
+      # two replicas on one host: keep replicas x torch threads <= cores (docs/service.md)
+      CREDLOC_LOCALIZER__TORCH_THREADS: ${CREDLOC_TORCH_THREADS_PER_REPLICA:-1}
     # the map (images, features, indexes) read-only; only what a rebuild writes is not:
     # error-model versions and the cross-validation records it caches
     volumes:
@@ -48,6 +50,8 @@ services:
       CREDLOC_MAP_DIR: /data/map
       CREDLOC_SESSION_STORE: redis://redis:6379/0
       CREDLOC_ADMIN_TOKEN: ${CREDLOC_ADMIN_TOKEN:?set an admin token}
+      # two replicas on one host: keep replicas x torch threads <= cores (docs/service.md)
+      CREDLOC_LOCALIZER__TORCH_THREADS: ${CREDLOC_TORCH_THREADS_PER_REPLICA:-1}
     # the map (images, features, indexes) read-only; only what a rebuild writes is not:
     # error-model versions and the cross-validation records it caches
     volumes:
