@@ -129,6 +129,9 @@ class LocalizeOut(BaseModel):
     candidates: list[CandidateOut]
     timings_ms: dict[str, float]
     error_model_version: str | None
+    map_version: str | None = Field(
+        None, description="the map version (traversals) this reply was computed on"
+    )
     condition: ConditionOut
     n_kpm_bin: BinOut | None = Field(None, description="left out for a no-fix")
     uncertainty: UncertaintyOut | None
@@ -314,27 +317,65 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {s: {"model": ErrorOut, "description": ERROR_STATUSES.get(s, "error")} for s in statuses}
 
 
-# -- admin jobs ----------------------------------------------------------------------
-class RebuildStarted(Closed):
+# -- admin jobs and map versions ----------------------------------------------------
+class JobAccepted(Closed):
     job_id: str
+    kind: str
     state: str
     status_url: str
 
 
+class JobProgress(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    stage: str | None = Field(None, description="e.g. cross-validation")
+    done: int | None = Field(None, description="tasks finished (cached ones included)")
+    total: int | None = None
+    item: str | None = Field(None, description="the task that just finished")
+
+
 class JobOut(BaseModel):
+    """A background job (any replica's), as kept in the shared job store. Extra keys are
+    allowed: a field added to a job must not turn its route into a 500."""
+
     model_config = ConfigDict(extra="allow")
     id: str
-    kind: str
+    kind: Literal["error-models", "add-traversal", "retire-traversal"]
+    params: dict[str, Any] = Field(description="add-traversal: src, name; retire-traversal: name")
     state: Literal["queued", "running", "succeeded", "failed"]
+    replica: str = Field(description="host:pid of the replica running it")
     created_at: float
     started_at: float | None
     finished_at: float | None
-    progress: dict[str, Any] = Field(
+    heartbeat_at: float | None = Field(description="last lease renewal (every 2 s while running)")
+    progress: JobProgress = Field(
         description="the child's last progress line: stage, done, total, item"
     )
-    result: dict[str, Any] | None
+    result: dict[str, Any] | None = Field(
+        description="on success: version, map_version, served_here, warnings (and for a "
+        "traversal change its vocabulary_fit and seconds per stage)"
+    )
     error: str | None
     log_tail: list[str]
+    pid: int | None = Field(None, description="the job's child process on its replica")
+
+
+class JobList(Closed):
+    jobs: list[JobOut] = Field(description="newest first, every replica's")
+
+
+class MapVersionOut(Closed):
+    version: str = Field(description="m + 12 hex digits of the content: same map, same name")
+    traversals: list[str]
+    created_at: str
+    parent: str | None
+    change: dict[str, Any] = Field(description="{kind: build|add|retire|legacy, traversal?}")
+    error_model_versions: list[str] = Field(description="error-model versions fitted on it")
+
+
+class MapVersionList(Closed):
+    current: str | None = Field(description="the map version CURRENT's error models name")
+    served: str | None = Field(description="the map version this replica serves")
+    versions: list[MapVersionOut] = Field(description="newest first")
 
 
 # -- health and map ------------------------------------------------------------------
@@ -346,6 +387,9 @@ class ReadyOut(BaseModel):
     model_config = ConfigDict(extra="allow")
     status: Literal["ready", "not_ready"]
     map: bool
+    map_version: str | None = Field(
+        None, description="the map version served (its traversals); the error models name it"
+    )
     error_models: str | None = Field(description="the error-model version served")
     session_store: Literal["ok", "unavailable"]
 
@@ -367,6 +411,7 @@ class MapInfoOut(BaseModel):
     camera: dict[str, Any] | None
     traversals: list[TraversalInfoOut]
     served_traversals: list[str]
+    map_version: str | None = Field(None, description="the map version served")
     error_model_version: str | None
     stages: list[str]
 
@@ -508,6 +553,7 @@ class SessionEvent(HistoryEntry):
 # -- admin error-model versions ---------------------------------------------------
 class VersionOut(Closed):
     version: str
+    map_version: str | None = Field(description="the map version the models were fitted on")
     created_at: str | None
     traversals: list[str] | None
     n_records: int | None
@@ -519,4 +565,5 @@ class VersionOut(Closed):
 class VersionsOut(Closed):
     current: str | None = Field(description="the version named in CURRENT")
     served: str | None = Field(description="the version this replica serves")
+    served_map_version: str | None = Field(description="the map version this replica serves")
     versions: list[VersionOut] = Field(description="newest first")
