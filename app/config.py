@@ -14,8 +14,6 @@ from typing import Literal
 from pydantic import BaseModel, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from app.domain.filters.config import RESTART_AFTER
-
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MAP_DIR = REPO_ROOT / "models" / "demo"
 
@@ -68,10 +66,13 @@ class LocalizerSettings(BaseModel):
 
 
 class FilterSettings(BaseModel):
-    chi2_level: float = Field(0.99, gt=0.0, lt=1.0)
-    reject_outliers: bool = False
-    restart_after: int = Field(
-        RESTART_AFTER, ge=0, le=1000, description="fixes in a row failing the gate before a restart"
+    """Service-wide session defaults; None: the motion preset's product default
+    (``app.domain.filters.config.PRODUCT_DEFAULTS``)."""
+
+    chi2_level: float | None = Field(None, gt=0.0, lt=1.0)
+    reject_outliers: bool | None = None
+    restart_after: int | None = Field(
+        None, ge=0, le=1000, description="fixes in a row failing the gate before a restart"
     )
     gsf_components: int = Field(2, ge=1, le=16)
 
@@ -98,6 +99,13 @@ class Settings(BaseSettings):
     session_store: str = Field("memory", description="'memory' or a redis:// URL")
     admin_token: SecretStr | None = None
     error_model_version: str | None = Field(None, description="None: the bundle's CURRENT")
+    dask_scheduler: str | None = Field(
+        None, description="tcp://HOST:PORT: admin jobs run their batch work on this Dask "
+        "cluster (workers must see the map at the same path); None: an embedded LocalCluster",
+    )  # fmt: skip
+    import_root: Path | None = Field(
+        None, description="folder POST /v1/admin/traversals may import from (None: disabled)"
+    )
     log_level: str = "info"
     limits: LimitSettings = LimitSettings()
     localizer: LocalizerSettings = LocalizerSettings()

@@ -7,7 +7,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import Depends, FastAPI
+from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
@@ -15,7 +15,6 @@ from app import __version__
 from app.api.errors import install_error_handlers
 from app.api.metrics import Metrics, install_metrics
 from app.api.openapi import complete_openapi
-from app.api.query_params import reject_unknown_query
 from app.api.ratelimit import Limit, RateLimiter, RateLimitMiddleware
 from app.api.routes import (
     admin,
@@ -33,9 +32,10 @@ from app.api.uploads import BodyLimitMiddleware
 from app.config import Settings, get_settings
 from app.domain.imageio import ImageLimits
 from app.services.localizer import LocalizerConfig
-from app.services.rebuild import RebuildManager, cli_command
+from app.services.rebuild import JobManager, cli_command, map_scope
 from app.services.runtime import MapRuntime
 from app.services.sessions import SessionDefaults, SessionService
+from app.storage.jobs import make_job_store
 from app.storage.session_feed import make_session_feed
 from app.storage.sessions import MemorySessionStore, RedisSessionStore, make_session_store
 
@@ -60,8 +60,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.sessions = SessionService(store, session_defaults(settings), feed)
         runtime = await run_in_threadpool(load_runtime, settings)
         app.state.runtime = runtime
-        app.state.rebuilds = RebuildManager(
-            lambda: cli_command(runtime.bundle.root),
+        jobs = make_job_store(settings.session_store)
+        manifest = runtime.bundle.manifest
+        app.state.jobs = JobManager(
+            jobs,
+            map_scope(manifest.name, manifest.created_at),
+            cli_command(runtime.root, settings.dask_scheduler),
             lambda result: runtime.adopt_rebuild(result.get("version")),
         )
         try:
@@ -69,11 +73,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             app.state.runtime = None
             runtime.close()
+            jobs.close()
             store.close()
             feed.close()
 
-    app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan,
-                  dependencies=[Depends(reject_unknown_query)])  # fmt: skip
+    app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.runtime = None
     app.state.metrics = Metrics()

@@ -205,3 +205,18 @@ class FixIn(BaseModel):
                 "alone is not a fix's error"
             )
         return self
+
+
+# -- admin: map changes ------------------------------------------------------------
+TRAVERSAL_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # = app.pipeline.traversals.TRAVERSAL_NAME
+
+
+class TraversalAddIn(BaseModel):
+    """A traversal to add: a folder under ``CREDLOC_IMPORT_ROOT`` in the ``import csv``
+    layout (its images and a ``poses.csv``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    src: str = Field(min_length=1, max_length=1024,
+                     description="folder relative to CREDLOC_IMPORT_ROOT, e.g. 'drive-0412'")  # fmt: skip
+    name: str | None = Field(None, pattern=TRAVERSAL_NAME,
+                             description="traversal name (default: the folder's name)")  # fmt: skip

@@ -56,7 +56,7 @@ def run_support(
     models: Mapping[str, TraversalErrorModel],
     runs: Sequence[QueryRun],
     conditions: Mapping[str, str],
-    query_condition: Sequence[str] | None = None,
+    query_condition: Sequence[str | None] | None = None,
     level: float = DEFAULT_SUPPORT_LEVEL,
 ) -> RunSupport:
     """Support of every fixed frame of the winner run of ``runs`` (one query traversal's

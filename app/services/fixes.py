@@ -48,6 +48,7 @@ class Located:
     error_model_version: str | None
     timings_ms: dict[str, float] = field(default_factory=dict)
     support: Support | None = None  # None for a no-fix that was never a fix
+    map_version: str | None = None
 
     def measurement(self, timestamp: float, kind: str = "gaussian") -> Measurement | None:
         """The filter's input: Gaussian error from the Gaussian model, mixture from the GMM;
@@ -60,20 +61,33 @@ class Located:
                   "bin": self.gaussian.bin_index, "error_model_version": self.error_model_version}  # fmt: skip
         noise = self.gmm if kind == "gmm" and self.gmm is not None else self.gaussian
         rho = noise.persistent_fraction
-        return Measurement(timestamp, w.pose.xy, self.gaussian.as_gaussian(), mixture, source,
-                           persistent_fraction=rho)  # fmt: skip
+        g = self.gaussian  # R of the right-place errors, and the chance of a wrong place
+        return Measurement(timestamp, w.pose.xy, g.as_gaussian(), mixture, source,
+                           persistent_fraction=rho, wrong_place_prob=g.wrong_place_prob,
+                           wrong_place_cov=g.wrong_place_cov())  # fmt: skip
 
 
 class FixService:
+    """One served version: the map version's localizer with the error models fitted on it.
+
+    A replica swaps a whole FixService (never its parts), so a request that took one
+    finishes on that map and those models, whatever is published meanwhile.
+    """
+
     def __init__(
-        self, localizer: Localizer, models: ErrorModelSet | None, limits: ImageLimits
+        self,
+        localizer: Localizer,
+        models: ErrorModelSet | None,
+        limits: ImageLimits,
+        map_version: str | None = None,
     ) -> None:
         self.localizer = localizer
         self.models = models
         self.limits = limits
+        self.map_version = map_version
 
     def with_models(self, models: ErrorModelSet) -> FixService:
-        return FixService(self.localizer, models, self.limits)
+        return FixService(self.localizer, models, self.limits, self.map_version)
 
     def locate(
         self,
@@ -121,7 +135,17 @@ class FixService:
                 m = None if m is None else widen_gmm(m, support)
         timings = {**result.timings_ms, "uncertainty": round((time.perf_counter() - t) * 1000.0, 3)}
         timings["total"] = round((time.perf_counter() - t0) * 1000.0, 3)
-        located = Located(result, g, m, condition, probs, models.version, timings, support)
+        located = Located(
+            result,
+            g,
+            m,
+            condition,
+            probs,
+            models.version,
+            timings,
+            support=support,
+            map_version=self.map_version,
+        )
         if support is not None and support.extrapolated and on_extrapolated == "no_fix":
             return withheld(located)
         return located
@@ -229,6 +253,7 @@ def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:
     out = result_to_dict(loc.result)
     out["timings_ms"] = loc.timings_ms
     out["error_model_version"] = loc.error_model_version
+    out["map_version"] = loc.map_version
     out["condition"] = {"estimated": loc.condition, "probabilities": loc.condition_probabilities}
     out["support"] = support_dict(loc.support)
     g, m = loc.gaussian, loc.gmm

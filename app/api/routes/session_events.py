@@ -16,16 +16,58 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.auth import AdminDep
 from app.api.deps import SessionsDep
+from app.api.errors import ApiError
 from app.api.replies import SessionEvent, SessionsOut, error_responses
 from app.domain.errors import CredlocError
 from app.storage.session_feed import GAP
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 KEEPALIVE_S = 15.0
-# an event stream is text; each event's data is a SessionEvent (OpenAPI 3.1 has no
-# field for that: x-sse-data names it, and response_model puts it in the components)
+# An event stream is described per event, as OpenAPI 3.2's itemSchema does (3.1 has no
+# field for it; Schemathesis reads itemSchema in 3.1 too, and `schema` beside it as the
+# whole stream, a list of events): an `update` event's data is a SessionEvent as JSON, a
+# `closed` one's the reason. x-sse-data names the update's data
+# for the console's schema check; response_model puts SessionEvent in the components.
+_JSON = {"type": "string", "contentMediaType": "application/json"}
 EVENT_CONTENT = {
-    "schema": {"type": "string"},
+    "schema": {"type": "array", "description": "the stream, read as its events (itemSchema)"},
+    "itemSchema": {
+        "type": "object",
+        "required": ["event", "data"],
+        "properties": {
+            "id": {"type": "string", "description": "the update's revision"},
+            "retry": {"type": "integer", "minimum": 0},
+            "event": {"enum": ["update", "closed"]},
+            "data": _JSON,
+        },
+        "oneOf": [
+            {
+                "properties": {
+                    "event": {"const": "update"},
+                    "data": {
+                        **_JSON,
+                        "contentSchema": {"$ref": "#/components/schemas/SessionEvent"},
+                    },
+                }
+            },
+            {
+                "properties": {
+                    "event": {"const": "closed"},
+                    "data": {
+                        **_JSON,
+                        "contentSchema": {
+                            "type": "object",
+                            "required": ["code", "message"],
+                            "properties": {
+                                "code": {"type": "string"},
+                                "message": {"type": "string"},
+                            },
+                        },
+                    },
+                }
+            },
+        ],
+    },
     "x-sse-data": {"$ref": "#/components/schemas/SessionEvent"},
 }
 
@@ -36,11 +78,14 @@ class EventStream(StreamingResponse):
 
 @router.get("", response_model=SessionsOut, responses=error_responses(401, 403, 503))
 async def list_sessions(
+    request: Request,
     _: AdminDep,
     sessions: SessionsDep,
     limit: Annotated[int, Query(ge=1, le=10_000, description="at most this many")] = 1000,
 ) -> SessionsOut:
     """The live sessions, most recently updated first (admin token)."""
+    if unknown := sorted(set(request.query_params) - {"limit"}):  # a typo is not a default
+        raise ApiError(422, "invalid_parameters", "unknown query parameters", unknown)
     records, more = await run_in_threadpool(sessions.records, limit)
     rows = [{k: getattr(r, k) for k in ("id", "vehicle_id", "filter", "created_at", "updated_at",
              "revision", "n_frames", "last_timestamp")} for r in records]  # fmt: skip

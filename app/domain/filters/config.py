@@ -7,7 +7,7 @@ through a JSON-compatible dict (``to_dict`` / ``from_dict``) next to the belief.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from app.domain.errors import CredlocError
@@ -172,3 +172,58 @@ FILTER_PRESETS: dict[str, SpfConfig] = {
         max_yaw_rate=3.0,  # turning on the spot in about a second
     ),
 }
+
+
+@dataclass(frozen=True, slots=True)
+class ProductDefaults:
+    """What a session of a motion preset runs with unless its options say otherwise.
+
+    The paper's Table II fuses every fix (``FILTER_PRESETS`` with ``restart_after`` =
+    ``RESTART_AFTER``: what ``credloc evaluate filters --paper`` runs). A session
+    serves a vehicle that wants a better position than single fixes give: a fix's
+    wrong-place probability is always used when its error model gives one (the SPF's
+    two-component likelihood, ``filters/spf.py``; the GMM's wrong-place component in a
+    GSF), ``reject_outliers`` keeps fixes failing the chi-square gate out, and
+    ``restart_after`` fixes in a row failing it take the track as lost. The values are
+    chosen by cross-validation over held-out traversals (docs/filters.md, "Product
+    defaults").
+    """
+
+    reject_outliers: bool
+    restart_after: int
+    gate_level: float = 0.99
+    noise_scale: float = 1.0  # the preset's process-noise stds times this
+
+
+PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
+    "car": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER),
+    # Gardens Point, each traversal held out, chosen on the other two (docs/filters.md,
+    # "Product defaults"): every fold chose noise x4 and no gate for Gaussian+SPF
+    "pedestrian": ProductDefaults(
+        reject_outliers=False, restart_after=RESTART_AFTER, noise_scale=4.0
+    ),
+}
+
+
+def product_config(
+    preset: str,
+    gate_level: float | None = None,
+    reject_outliers: bool | None = None,
+    restart_after: int | None = None,
+    noise_scale: float | None = None,
+) -> SpfConfig:
+    """The preset's SPF settings with its product defaults; a given value overrides."""
+    d = PRODUCT_DEFAULTS[preset]
+    base = FILTER_PRESETS[preset]
+    return replace(
+        base,
+        noise=base.noise.scaled(d.noise_scale if noise_scale is None else noise_scale),
+        gate_level=d.gate_level if gate_level is None else gate_level,
+        reject_outliers=d.reject_outliers if reject_outliers is None else reject_outliers,
+        restart_after=d.restart_after if restart_after is None else restart_after,
+    )
+
+
+def paper_config(preset: str) -> SpfConfig:
+    """The paper's Table II settings for a preset: every fix fused, the restart on."""
+    return replace(FILTER_PRESETS[preset], reject_outliers=False, restart_after=RESTART_AFTER)
