@@ -22,6 +22,7 @@ and per-localization costs.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import shutil
@@ -59,16 +60,22 @@ def export_csv(bundle_dir: Path, name: str, out: Path) -> Path:
 
 
 def without(bundle_dir: Path, name: str, out: Path) -> Path:
-    """A copy of the bundle as it was before ``name`` was driven (records and models kept)."""
+    """A copy of the bundle as it was before ``name`` was driven (the other pairs' records
+    kept)."""
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(bundle_dir, out, ignore=shutil.ignore_patterns(name))
     for f in out.glob("records/*/**/*.np[yz]"):  # its pair runs and statistics: redone
         if f"__{name}__" in f.name or f.name.startswith((f"pair__{name}__", f"{name}__")):
             f.unlink()
-    bundle = open_bundle(out)
-    bundle.update_manifest(
-        traversals=tuple(t for t in bundle.manifest.traversals if t.name != name)
-    )
+    manifest = json.loads((out / "manifest.json").read_text())  # unopenable until it goes
+    manifest["traversals"] = [t for t in manifest["traversals"] if t["name"] != name]
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    # the models and map version of the L+1 map go too (the add publishes them again);
+    # the L-map's own models are not needed: add-traversal refits from the records
+    shutil.rmtree(out / "error_models", ignore_errors=True)
+    for mv in (out / "maps").glob("*.json"):
+        if name in json.loads(mv.read_text())["traversals"]:
+            mv.unlink()
     return out
 
 
@@ -112,7 +119,7 @@ def main() -> None:
           f"{add_cpu:.1f} CPU-s "
           f"(import {sec['import']} s, map {sec['map']} s, models {sec['models']} s; "
           f"{added['error_models']['batch']['tasks']} pair tasks; load {os.getloadavg()[0]:.1f})")  # fmt: skip
-    print(f"vocabulary fit: {added['map']['vocabulary_fit'][args.traversal]['message']}")
+    print(f"vocabulary fit: {added['map'].get('vocabulary_fit')}")
     if not args.full:
         return
     full_dir = from_images(args.bundle, args.out / "full")
