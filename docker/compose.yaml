@@ -75,6 +75,8 @@ services:
       CREDLOC_ADMIN_TOKEN: ${CREDLOC_ADMIN_TOKEN:?set an admin token}
       CREDLOC_DASK_SCHEDULER: tcp://dask-scheduler:8786
       CREDLOC_IMPORT_ROOT: /data/incoming
+      # two replicas on one host: keep replicas x torch threads <= cores (docs/service.md)
+      CREDLOC_LOCALIZER__TORCH_THREADS: ${CREDLOC_TORCH_THREADS_PER_REPLICA:-1}
     # the map (images, features, indexes) read-only; only what a rebuild writes is not
     volumes:
       - ./map:/data/map:ro
