@@ -112,12 +112,16 @@ class Cluster:
     # -- lifecycle --------------------------------------------------------------------
     def start(self) -> None:
         self.workdir.mkdir(parents=True, exist_ok=True)
-        self.start_redis()
-        for k in (0, 1):
-            self.start_replica(k)
-        for k in (0, 1):
-            self.wait_ready(k)
-        self.start_nginx()
+        try:
+            self.start_redis()
+            for k in (0, 1):
+                self.start_replica(k)
+            for k in (0, 1):
+                self.wait_ready(k)
+            self.start_nginx()
+        except BaseException:  # a replica that never got ready must not outlive the bench
+            self.stop()
+            raise
 
     def stop(self) -> None:
         for proc in (self.nginx, *self.replicas, self.redis):
@@ -180,7 +184,7 @@ class Cluster:
             stdout=(self.workdir / f"replica{k}.log").open("ab"), stderr=subprocess.STDOUT,
         )  # fmt: skip
 
-    def wait_ready(self, k: int, timeout: float = 300) -> None:
+    def wait_ready(self, k: int, timeout: float = 900) -> None:
         proc = self.replicas[k]
         wait_port(self.replica_ports[k], timeout, proc)
         deadline = time.monotonic() + timeout

@@ -112,6 +112,35 @@ class InlierMatchesOut(Closed):
     map_xy: list[list[float]] = Field(description="(k, 2) pixels in the map image's frame")
 
 
+class SupportVoteOut(Closed):
+    condition: str
+    traversal: str = Field(description="that condition's traversal with the most inliers")
+    n_kpm: int
+    offset_m: list[float] = Field(description="its fix minus the winner's (m, map frame)")
+    distance_m: float
+    mahalanobis2: float = Field(description="offset against both models' covariances")
+    agrees: bool = Field(description="mahalanobis2 within the chi-square quantile of level")
+
+
+class SupportEvidenceOut(Closed):
+    cue: Literal["per-traversal fixes"]
+    level: float = Field(description="the region the votes are judged against")
+    votes: list[SupportVoteOut] = Field(description="one per other condition that verified")
+    disagreeing: int
+    voting_conditions: int
+    summary: str
+
+
+class SupportOut(Closed):
+    """Whether the map holds training evidence of this fix's kind (docs/service.md)."""
+
+    status: Literal["supported", "extrapolated"] = Field(
+        description="extrapolated: most other conditions' best fixes contradict the winner; "
+        "its regions are widened by their offsets"
+    )
+    evidence: SupportEvidenceOut
+
+
 class LocalizeOut(BaseModel):
     """The /v1/localize reply (see docs/service.md)."""
 
@@ -139,8 +168,8 @@ class LocalizeOut(BaseModel):
     inlier_matches: InlierMatchesOut | None = Field(
         None, description="the winner's verified matches (only when the request set matches)"
     )
-    support: dict[str, Any] | None = Field(
-        None, description="whether the map supports the fix: {status, evidence}, where present"
+    support: SupportOut | None = Field(
+        None, description="whether the map holds evidence of this fix's kind (null: no fix)"
     )
 
 
@@ -467,6 +496,9 @@ class SessionUpdate(Closed):
         description="the client's fix (/fixes) or the frame's localization (/frames)"
     )
     heading_known: bool = True
+    support: SupportOut | None = Field(
+        None, description="the fused fix's support flag (null: a client's fix or no fix)"
+    )
 
 
 class UpdateOut(SessionUpdate):

@@ -1,7 +1,10 @@
 """The paper's filter evaluation (Table II): d_err and covariance credibility.
 
 Held-out query traversals are localized against the remaining database traversals
-(``crossval.query_run``, cached) and run in time order through four filters:
+(the winner of their cached pair runs, ``crossval.winner_run``; a corrupted run through
+``crossval.query_run``) and run in time order through four filters; a clean run's
+fixes carry their support flag and the model methods take extrapolated fixes widened,
+as the service serves them:
 
 1. ``baseline+spf``: SPF with one constant covariance per condition, tuned on
    validation data (leave-one-out runs inside the database: the scale of the
@@ -24,7 +27,7 @@ Gaussian, highest-density region for a mixture).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -34,6 +37,7 @@ import numpy.typing as npt
 
 from app.domain.calibration.metrics import block_length, bootstrap_mean_ci
 from app.domain.error_model.config import ErrorModelConfig
+from app.domain.error_model.support import Support, widen_gaussian, widen_gmm
 from app.domain.filters import (
     FILTER_PRESETS,
     PRODUCT_DEFAULTS,
@@ -46,7 +50,7 @@ from app.domain.filters import (
 )
 from app.domain.filters.credibility import belief_position, credible_level
 from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
-from app.pipeline.crossval import QueryRun, ego_error
+from app.pipeline.crossval import QueryRun, ego_error, winner_run
 from app.pipeline.modelbuild import (
     BOOTSTRAP_BLOCK_S,
     Workspace,
@@ -54,6 +58,7 @@ from app.pipeline.modelbuild import (
     fit_condition_classifier,
     fit_models,
 )
+from app.pipeline.support import run_support
 from app.storage.bundle import open_bundle
 
 log = logging.getLogger("credloc.eval_filters")
@@ -244,8 +249,13 @@ def _or_inf(x: float | None) -> float:
 def ws_query_run(
     ws: Workspace, query: str, database: Sequence[str], corrupt: Any = None
 ) -> QueryRun:
+    """``query`` against ``database``: the winner of its (cached) pair runs, what the
+    service's per-traversal verification answers and the calibration evaluation
+    scores; a corrupted run is localized again (its corrupted frames re-extracted)."""
     from app.pipeline.crossval import query_run
 
+    if corrupt is None:
+        return winner_run(ws.pair_runs(query, database))
     return query_run(ws.localizer, ws.cache_dir, query, database, corrupt, ws.workers)
 
 
@@ -297,19 +307,41 @@ def model_noise(
     conditions: Sequence[str | None],
     kind: str,
     persistent: bool = True,
+    support: Mapping[int, Support] | None = None,
 ) -> NoiseFn:
     """Each fix's error from its matched traversal's model (the Gaussian's wrong-place
     probability with it); ``persistent`` False drops the persistent fraction (every fix
-    independent, as in the paper)."""
+    independent, as in the paper). A frame whose ``support`` is extrapolated gets the
+    widened answer, as the service serves it."""
 
     def noise(i: int) -> FixNoise:
         model = models[str(run.match_traversal[i])]
         u = model.predict(int(run.n_kpm[i]), float(run.match_heading[i]), kind=kind,
                           group=model.group_for(conditions[i]))  # fmt: skip
+        s = (support or {}).get(i)
+        if s is not None and s.extrapolated:
+            u = widen_gaussian(u, s) if kind == "gaussian" else widen_gmm(u, s)
         return FixNoise(u.as_gaussian(), u.mixture, u.persistent_fraction if persistent else 0.0,
                         u.wrong_place_prob, u.wrong_place_cov())  # fmt: skip
 
     return noise
+
+
+def frame_support(
+    ws: Workspace, run: QueryRun, models: dict[str, Any], query: str,
+    database: Sequence[str], conditions: Sequence[str | None],
+) -> dict[int, Support]:  # fmt: skip
+    """Support of each fixed frame of a clean run built from its pair runs, by frame,
+    with the other traversals' fixes rotated into the map frame (the filters' frame)."""
+    pairs = ws.pair_runs(query, database)
+    sup = run_support(models, pairs, ws.conditions, list(conditions))
+    out = {}
+    for i, s in zip(np.flatnonzero(run.ok), sup.supports, strict=True):
+        R = rotation(float(run.match_heading[i]))  # votes are in the winner's ego frame
+        votes = tuple(replace(v, offset=R @ v.offset, covariance=R @ v.covariance @ R.T)
+                      for v in s.votes)  # fmt: skip
+        out[int(i)] = replace(s, votes=votes)
+    return out
 
 
 @dataclass
@@ -360,6 +392,7 @@ class FilterEvaluation:
         est: Sequence[str | None],
         spf_cfg: SpfConfig,
         methods: Sequence[str] = (*METHODS, *INDEPENDENT),
+        support: Mapping[int, Support] | None = None,
     ) -> list[tuple[NoiseFn, bool, str]]:
         """(noise, GSF?, method) for each of ``methods``: the four methods, then the two
         model methods with every fix independent (the paper's filters). The baselines'
@@ -377,7 +410,9 @@ class FilterEvaluation:
                 noise = constant_noise(run, cov_c, mix_c if gsf else None)
             else:
                 kind = "gmm" if gsf else "gaussian"
-                noise = model_noise(run, self.models, est, kind, not m.endswith(":independent"))
+                persistent = not m.endswith(":independent")  # the paper's filters: no flag
+                noise = model_noise(run, self.models, est, kind, persistent,
+                                    support if persistent else None)  # fmt: skip
             out.append((noise, gsf, m))
         return out
 
@@ -409,12 +444,18 @@ def evaluate_filters(
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
     for q in queries:
         run, est = ev.query(q, _corruption(ev.bundle, q, corrupt, seed))
+        support: dict[int, Support] = {}
+        if corrupt is None:  # each fix's support flag from the same pair runs
+            support = frame_support(ev.ws, run, ev.models, q, ev.database, list(est))
         spf_cfg = filter_settings(run, paper, reject_outliers, restart_after)
         runs = [run_filter(run, noise, spf_cfg, gsf, name)
-                for noise, gsf, name in ev.specs(q, run, est, spf_cfg)]  # fmt: skip
+                for noise, gsf, name in ev.specs(q, run, est, spf_cfg, support=support)]  # fmt: skip
         block = block_length(run.timestamp, BOOTSTRAP_BLOCK_S)
         report[q] = {r.method: r.summary(run.true_xy, block) for r in runs}
         report[q]["measurement"] = _measurement_stats(run, runs[0].started)
+        report[q]["measurement"]["extrapolated_fraction"] = (
+            float(np.mean([v.extrapolated for v in support.values()])) if support else None
+        )
         if not paper:
             report[q]["settings"] = _settings_of(spf_cfg, motion_preset_name(run))
         tracks[q] = (run, runs)
@@ -422,7 +463,27 @@ def evaluate_filters(
         from app.evaluation.filter_report import write_filter_artifacts
 
         write_filter_artifacts(report, tracks, Path(out_dir), ev.bundle, corrupt)
+    report["across_drives"] = _across_drives(report, tracks, ev.bundle, out_dir, corrupt)
     return report
+
+
+def _across_drives(report: dict[str, Any], tracks: dict[str, Any], bundle: Any,
+                   out_dir: Path | None, corrupt: str | None) -> dict[str, Any]:  # fmt: skip
+    """Pooled over the held-out drives per condition and overall (``filter_fleet``);
+    with ``out_dir``, its table is appended to the markdown and the JSON rewritten."""
+    from app.evaluation.filter_fleet import filter_fleet_markdown, filters_across_drives
+    from app.storage.atomic import atomic_write_json
+
+    conditions = {q: bundle.info(q).condition for q in tracks}
+    blocks = {q: int(report[q][METHODS[0]]["bootstrap_block"]) for q in tracks}
+    fleet = filters_across_drives(tracks, conditions, blocks)
+    if out_dir is not None:  # the files write_filter_artifacts wrote, with the fleet rows
+        tag = corrupt or "clean"
+        md = Path(out_dir) / f"filters_{tag}.md"
+        md.write_text(md.read_text() + "\nAcross drives (every scored frame of each "
+                      "group's held-out drives):\n\n" + filter_fleet_markdown(fleet))  # fmt: skip
+        atomic_write_json(Path(out_dir) / f"filters_{tag}.json", {**report, "across_drives": fleet})
+    return fleet
 
 
 def _settings_of(cfg: SpfConfig, preset: str) -> dict[str, Any]:

@@ -55,6 +55,8 @@ def records_key(bundle: MapBundle, config: LocalizerConfig, preset: str | None =
     cfg = asdict(config)
     for name in ("verify_workers", "torch_threads", "limits"):  # how fast, not what
         cfg.pop(name, None)
+    if cfg.get("verify_each_traversal"):  # the default: keys of runs cached before it stay
+        cfg.pop("verify_each_traversal")
     index = bundle.manifest.stages.get("index", {}).get("signature", {})
     payload = {
         "preset": preset or bundle.manifest.feature_preset,

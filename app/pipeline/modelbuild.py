@@ -22,7 +22,12 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.domain.calibration.metrics import block_length, calibration_report, coverage_warnings
+from app.domain.calibration.metrics import (
+    CoverageScores,
+    block_length,
+    calibration_report,
+    coverage_warnings,
+)
 from app.domain.calibration.plots import ece_table_markdown, reliability_diagram
 from app.domain.condition import ConditionClassifier, image_statistics
 from app.domain.error_model.config import ErrorModelConfig
@@ -43,6 +48,7 @@ from app.pipeline.crossval import (
     winner_run,
 )
 from app.pipeline.pairs import PAIR_CHUNK_ROWS, compute_pairs
+from app.pipeline.support import RunSupport, run_support, served_scores
 from app.services.localizer import Localizer, LocalizerConfig
 from app.services.served_models import KINDS, ErrorModelSet
 from app.storage.atomic import atomic_write, atomic_write_json
@@ -165,6 +171,10 @@ class Workspace:
         """Cross-validation records among ``traversals``: every pair, or each frame's winner."""
         return collect_records(self.bundle, traversals, self.pair, source, progress)
 
+    def pair_runs(self, query: str, database: Sequence[str], stride: int = 1) -> list[QueryRun]:
+        """``query`` localized against each database traversal alone (cached)."""
+        return [self.pair(query, m, stride) for m in database]
+
     def heldout_records(
         self,
         query: str,
@@ -237,13 +247,10 @@ def fit_models(
 BOOTSTRAP_BLOCK_S = 30.0
 
 
-def score(
-    models: dict[str, TraversalErrorModel], records: ErrorRecords, kind: str, block: int = 1
-) -> dict[str, Any]:
-    """Calibration figures of ``records`` (in time order when ``block`` > 1: the
+def calibration_figures(scores: CoverageScores, block: int = 1) -> dict[str, Any]:
+    """Calibration figures of ``scores`` (in time order when ``block`` > 1: the
     intervals resample runs of ``block`` consecutive fixes)."""
-    report = calibration_report(score_records(models, records, kind=kind), block=block)
-    d = report.to_dict()
+    d = calibration_report(scores, block=block).to_dict()
     return {
         "bootstrap_block": d["bootstrap_block"],
         "ece": d["ece"],
@@ -256,6 +263,59 @@ def score(
     }
 
 
+def score(
+    models: dict[str, TraversalErrorModel], records: ErrorRecords, kind: str, block: int = 1
+) -> dict[str, Any]:
+    """Calibration figures of ``records`` under ``models`` (:func:`calibration_figures`)."""
+    return calibration_figures(score_records(models, records, kind=kind), block)
+
+
+@dataclass(frozen=True)
+class HeldoutRun:
+    """One held-out traversal scored: its records (in frame order), the scores of each
+    model kind as served (rows = its fixes, in order; extrapolated fixes widened) and
+    the bootstrap block length. With ``support`` (fixes built from pair runs):
+    ``unwidened`` holds the same scores without the widening."""
+
+    records: ErrorRecords
+    scores: dict[str, CoverageScores]
+    block: int
+    support: RunSupport | None = None
+    unwidened: dict[str, CoverageScores] | None = None
+
+
+def heldout_scores(
+    ws: Workspace,
+    queries: Sequence[str],
+    database: Sequence[str],
+    config: ErrorModelConfig,
+    progress: Progress | None = None,
+    query_stride: int = 1,
+    from_pairs: bool = False,
+) -> tuple[dict[str, TraversalErrorModel], dict[str, HeldoutRun]]:
+    """Fit on ``database`` alone, score each query traversal localized against it
+    (``from_pairs``: the query's run built from its cached pair runs, and each fix's
+    support flag from the same runs, extrapolated fixes scored widened)."""
+    fit_records = ws.pair_records(database, progress, config.records)
+    models = fit_models(fit_records, config, database, fitted_at=_now())
+    clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
+    runs: dict[str, HeldoutRun] = {}
+    kinds = [k for k in KINDS if k == "gaussian" or config.gmm]
+    for q in queries:
+        recs = ws.heldout_records(q, database, clf, stride=query_stride, from_pairs=from_pairs)
+        times = ws.bundle.table(q).timestamp[:: max(query_stride, 1)][recs.ok]
+        block = block_length(times, BOOTSTRAP_BLOCK_S)
+        base = {k: score_records(models, recs, kind=k) for k in kinds}
+        if not from_pairs:
+            runs[q] = HeldoutRun(recs, base, block)
+            continue
+        sup = run_support(models, ws.pair_runs(q, database, query_stride), ws.conditions,
+                          recs.query_condition.tolist())  # fmt: skip
+        served = {k: served_scores(models, recs, base[k], sup, k) for k in kinds}
+        runs[q] = HeldoutRun(recs, served, block, sup, base)
+    return models, runs
+
+
 def evaluate_heldout(
     ws: Workspace,
     queries: Sequence[str],
@@ -264,29 +324,46 @@ def evaluate_heldout(
     progress: Progress | None = None,
     query_stride: int = 1,
     from_pairs: bool = False,
+    runs: dict[str, HeldoutRun] | None = None,
 ) -> dict[str, Any]:
-    """Fit on ``database`` alone, score each query traversal localized against it
-    (``from_pairs``: the query's run built from its cached pair runs)."""
-    fit_records = ws.pair_records(database, progress, config.records)
-    models = fit_models(fit_records, config, database, fitted_at=_now())
-    clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
+    """The calibration report of each query (``runs`` from :func:`heldout_scores`, else
+    computed here)."""
+    if runs is None:
+        _, runs = heldout_scores(ws, queries, database, config, progress, query_stride,
+                                 from_pairs)  # fmt: skip
     out: dict[str, Any] = {}
     for q in queries:
-        recs = ws.heldout_records(q, database, clf, stride=query_stride, from_pairs=from_pairs)
-        times = ws.bundle.table(q).timestamp[:: max(query_stride, 1)][recs.ok]
-        block = block_length(times, BOOTSTRAP_BLOCK_S)
+        run = runs[q]
         out[q] = {
-            "n": int(recs.ok.sum()),
-            "no_fix_rate": float(recs.no_fix_rate),
+            "n": int(run.records.ok.sum()),
+            "no_fix_rate": float(run.records.no_fix_rate),
             "condition": ws.bundle.info(q).condition,
         }
-        out[q].update(
-            {
-                kind: score(models, recs, kind, block=block)
-                for kind in KINDS
-                if kind == "gaussian" or config.gmm
+        out[q].update({k: calibration_figures(s, run.block) for k, s in run.scores.items()})
+        if run.support is not None and run.unwidened is not None:
+            out[q]["extrapolated_fraction"] = run.support.extrapolated_fraction
+            out[q]["support"] = support_figures(run)
+    return out
+
+
+def support_figures(run: HeldoutRun) -> dict[str, Any]:
+    """What the flag did to one held-out traversal: the figures without the widening,
+    and the flagged fixes' median 95 % region radius with and without it."""
+    assert run.support is not None and run.unwidened is not None
+    flags = run.support.extrapolated
+    out: dict[str, Any] = {"n_extrapolated": int(flags.sum())}
+    for k, base in run.unwidened.items():
+        d = calibration_report(base).to_dict()
+        i95 = int(np.flatnonzero(np.isclose(base.levels, 0.95))[0])
+        flagged = {}
+        if flags.any():
+            flagged = {
+                "median_bound_95_m": float(np.median(run.scores[k].radius[flags, i95])),
+                "median_bound_95_unwidened_m": float(np.median(base.radius[flags, i95])),
             }
-        )
+        out[k] = {"without_widening": {"ece": d["ece"], "coverage": {
+            c: d["coverage"][c] for c in ("0.68", "0.95", "0.997") if c in d["coverage"]},
+            "sharpness_m": d["sharpness"]}, "flagged": flagged}  # fmt: skip
     return out
 
 
@@ -468,6 +545,7 @@ def _meta(
         q: {
             "condition": r["condition"],
             "n": r["n"],
+            "extrapolated_fraction": r.get("extrapolated_fraction", 0.0),
             **{
                 k: {
                     "ece": r[k]["ece"],
@@ -501,6 +579,10 @@ def _meta(
     }
 
 
+#: a self-check fold with more of its fixes flagged extrapolated than this is warned about
+EXTRAPOLATED_WARNING = 0.5
+
+
 def self_check_warnings(per_traversal: dict[str, Any]) -> list[dict[str, Any]]:
     """The self-check folds whose coverage left its band (``coverage_warnings``).
 
@@ -510,6 +592,18 @@ def self_check_warnings(per_traversal: dict[str, Any]) -> list[dict[str, Any]]:
     instead of three"). A map that adds such a traversal removes it."""
     out = []
     for t, fold in per_traversal.items():
+        share = float(fold.get("extrapolated_fraction", 0.0))
+        if share > EXTRAPOLATED_WARNING:
+            out.append({
+                "traversal": t, "condition": fold["condition"], "model": "support",
+                "level": None, "observed": share, "band": [0.0, EXTRAPOLATED_WARNING],
+                "verdict": "extrapolated",
+                "message": (
+                    f"{t} held out: {100 * share:.0f} % of its fixes flagged extrapolated "
+                    "(the other conditions' best fixes disagree with the winner): the rest "
+                    "of the map holds no traversal of its kind; its fixes are served widened"
+                ),
+            })  # fmt: skip
         for kind in KINDS:
             if kind not in fold:
                 continue

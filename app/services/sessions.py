@@ -260,6 +260,7 @@ class SessionService:
                         "posterior": None,
                         "update": None,
                         "fix": fix,
+                        "support": None if fix is None else fix.get("support"),
                         "restarted": False,
                         "heading_known": False,
                     }
@@ -431,4 +432,6 @@ def summarize(
         },
         "restarted": restarted,
         "fix": fix,
+        # the fused fix's support flag (None for a client's own fix or a no-fix)
+        "support": None if fix is None else fix.get("support"),
     }

@@ -125,7 +125,7 @@
       rows.push(["model", `${esc(u.model)} summary · ${esc(r.error_model_version)}`]);
       if (u.insufficient_levels.length) rows.push(["insufficient", esc(u.insufficient_levels.join(", "))]);
     }
-    if (r.support) rows.push(["support", `<span class="badge ${r.support.status === "supported" ? "ok" : "warn"}">${esc(r.support.status)}</span> ${esc(typeof r.support.evidence === "string" ? r.support.evidence : "")}`]);
+    if (r.support) rows.push(["support", `<span class="badge ${r.support.status === "supported" ? "ok" : "warn"}">${esc(r.support.status)}</span> ${esc(r.support.evidence ? r.support.evidence.summary : "")}`]);
     const cond = r.condition;
     if (cond.estimated) rows.push(["condition", `${esc(cond.estimated)} (${pct(cond.probabilities[cond.estimated], 0)})`]);
     el("fix").innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
