@@ -16,7 +16,8 @@ model and vocabulary is the built map's own (real XFeat features of its images);
 big traversal k repeats database traversal k mod L of ``BUILT`` as many times as
 it takes (``<image_id>~<tile>``, positions moved 2 km further per tile, global
 descriptors with a little noise so the tiles are not exact ties). Big traversals
-past the L real ones get a copy of their base's error model. Image files are not
+past the L real ones (named ``<base>-tile<k>``: traversal names are plain) get a copy of
+their base's error model. Image files are not
 copied (a replica never reads map images). The answers are not an accuracy figure:
 they are timed on a map 127k images large whose records have real sizes.
 
@@ -75,7 +76,7 @@ def plan(src: MapBundle, images: int | None, traversals: int) -> list[tuple[str,
         sizes = [len(src.table(bases[k % len(bases)])) for k in range(traversals)]
     else:
         sizes = [images // traversals + (k < images % traversals) for k in range(traversals)]
-    return [(b if k < len(bases) else f"{b}~{k}", b, n)
+    return [(b if k < len(bases) else f"{b}-tile{k}", b, n)
             for k, n in enumerate(sizes) for b in [bases[k % len(bases)]]]  # fmt: skip
 
 
