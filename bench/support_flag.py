@@ -11,9 +11,13 @@ runs (nothing is matched again):
 - the **held-out drives** (``--queries``): the same with the models fitted on the whole
   database (each of them has its lane and condition in the map).
 
-The level is the one parameter of the flag; choose it here over the folds (never on
-the held-out drives): the targets are >= 80 % flagged where no partner is left and
-<= 10 % where one is.
+The flag has two parameters: the votes' level (``--levels``) and the inlier cue's alpha
+(``--alphas``, its false-flag rate where the map has the kind). Both are chosen here
+over the folds, never on the held-out drives: the targets are >= 80 % flagged where no
+partner is left and <= 10 % where one is. ``--alphas`` prints a leave-one-fold-out
+choice: for each fold, the alpha the other eight choose (the largest mean flagged over
+their no-partner folds with at most 10 % on every partner fold, the smaller alpha on a
+tie) and the fold's own flag rate at it.
 
     .venv/bin/python bench/support_flag.py /work/data/issue15/fleet --queries fleet_sunny_01,...
 """
@@ -21,6 +25,8 @@ the held-out drives): the targets are >= 80 % flagged where no partner is left a
 from __future__ import annotations
 
 import argparse
+import itertools
+import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,6 +36,7 @@ import numpy as np
 
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.evaluate import score_records
+from app.domain.error_model.support import DEFAULT_INLIER_ALPHA, DEFAULT_SUPPORT_LEVEL
 from app.pipeline.modelbuild import Workspace, fit_condition_classifier, fit_models
 from app.pipeline.support import run_support, served_scores
 from app.storage.bundle import MapBundle, open_bundle
@@ -48,18 +55,25 @@ def has_partner(bundle: MapBundle, held: str, rest: Sequence[str]) -> bool | Non
 
 
 def fold_row(
-    ws: Workspace, held: str, rest: Sequence[str], config: ErrorModelConfig, levels: Sequence[float]
+    ws: Workspace,
+    held: str,
+    rest: Sequence[str],
+    config: ErrorModelConfig,
+    levels: Sequence[float],
+    alphas: Sequence[float | None] = (DEFAULT_INLIER_ALPHA,),
 ) -> list[dict[str, Any]]:
-    models = fit_models(ws.pair_records(rest, source=config.records), config, rest)
+    models = fit_models(ws.pair_records(rest, source=config.records), config, rest,
+                        pairs=ws.pair_records(rest, source="pairs"))  # fmt: skip
     clf = fit_condition_classifier(ws.bundle, rest, ws.cache_dir)
     recs = ws.heldout_records(held, rest, clf, from_pairs=True)
     pairs = ws.pair_runs(held, rest)
     out = []
-    for level in levels:
-        sup = run_support(models, pairs, ws.conditions, recs.query_condition.tolist(), level)
+    for level, alpha in itertools.product(levels, alphas):
+        sup = run_support(models, pairs, ws.conditions, recs.query_condition.tolist(), level,
+                          alpha)  # fmt: skip
         flags = sup.extrapolated
-        row: dict[str, Any] = {"traversal": held, "level": level, "n": int(flags.size),
-                               "flagged": sup.extrapolated_fraction,
+        row: dict[str, Any] = {"traversal": held, "level": level, "alpha": alpha,
+                               "n": int(flags.size), "flagged": sup.extrapolated_fraction,
                                "partner": has_partner(ws.bundle, held, rest)}  # fmt: skip
         for kind in ("gaussian", "gmm"):
             base = score_records(models, recs, kind=kind)
@@ -94,14 +108,36 @@ def _fmt(row: dict[str, Any]) -> str:
     )
 
 
+def choose_alpha(rows: Sequence[dict[str, Any]], folds: Sequence[str]) -> float | None:
+    """The alpha the ``folds`` choose (module doc); None if none keeps partner folds <= 10 %."""
+    best: tuple[float, float] | None = None
+    for a in sorted({r["alpha"] for r in rows if r["alpha"] is not None}):
+        sel = [r for r in rows if r["alpha"] == a and r["traversal"] in folds]
+        if any(r["flagged"] > 0.10 for r in sel if r["partner"] is True):
+            continue
+        no = [r["flagged"] for r in sel if r["partner"] is False]
+        score = float(np.mean(no)) if no else 0.0
+        if best is None or score > best[0]:
+            best = (score, a)
+    return None if best is None else best[1]
+
+
+def _alpha(v: str) -> float | None:
+    return None if v.lower() == "none" else float(v)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("bundle", type=Path)
     p.add_argument("--queries", default="", help="held-out drives (models on the whole database)")
-    p.add_argument("--levels", default="0.99,0.997,0.999")
+    p.add_argument("--levels", default=f"{DEFAULT_SUPPORT_LEVEL:g}")
+    p.add_argument("--alphas", default=f"{DEFAULT_INLIER_ALPHA:g}",
+                   help="inlier-cue alphas, 'none' for votes only")  # fmt: skip
+    p.add_argument("--json", type=Path, default=None, help="write the rows here too")
     args = p.parse_args()
     queries = [q for q in args.queries.split(",") if q]
     levels = [float(v) for v in args.levels.split(",")]
+    alphas = [_alpha(v) for v in args.alphas.split(",")]
     bundle = open_bundle(args.bundle, require=("features", "index"))
     database = [t for t in bundle.traversal_names("database") if t not in queries]
     ws = Workspace.open(bundle, database + queries)
@@ -109,24 +145,36 @@ def main() -> None:
     t0 = time.perf_counter()
     rows = []
     for held in database:
-        rows += fold_row(ws, held, [t for t in database if t != held], config, levels)
+        rows += fold_row(ws, held, [t for t in database if t != held], config, levels, alphas)
     for q in queries:
-        rows += fold_row(ws, q, database, config, levels)
+        rows += fold_row(ws, q, database, config, levels, alphas)
     head = ("| held out | partner left | fixes | flagged % | Gaussian cov 0.95 (unwidened -> "
             "served) | GMM cov 0.95 | Gaussian flagged 95 % bound m | GMM flagged 95 % "
             "region radius m | Gaussian all fixes' 95 % bound m |")  # fmt: skip
-    for level in levels:
-        print(f"\nlevel {level:g}\n\n{head}\n|" + "---|" * 9)
-        for r in rows:
-            if r["level"] == level:
-                print(_fmt(r))
-        sel = [r for r in rows if r["level"] == level and r["traversal"] in database]
+    for level, alpha in itertools.product(levels, alphas):
+        mine = [r for r in rows if r["level"] == level and r["alpha"] == alpha]
+        print(f"\nlevel {level:g}, inlier alpha {alpha}\n\n{head}\n|" + "---|" * 9)
+        for r in mine:
+            print(_fmt(r))
+        sel = [r for r in mine if r["traversal"] in database]
         no = [r["flagged"] for r in sel if r["partner"] is False]
         yes = [r["flagged"] for r in sel if r["partner"] is True]
-        drives = [r["flagged"] for r in rows if r["level"] == level and r["traversal"] in queries]
+        drives = [r["flagged"] for r in mine if r["traversal"] in queries]
         print(f"\nfolds without a partner: min flagged {100 * min(no, default=np.nan):.1f} % "
               f"(target >= 80); folds with one: max {100 * max(yes, default=np.nan):.1f} %; "
               f"held-out drives: max {100 * max(drives, default=np.nan):.1f} % (target <= 10)")  # fmt: skip
+    if len([a for a in alphas if a is not None]) > 1:
+        print("\nleave-one-fold-out choice of alpha (level "
+              f"{levels[0]:g}): | held-out fold | alpha the other 8 choose | its flagged % |")  # fmt: skip
+        lv = [r for r in rows if r["level"] == levels[0]]
+        for held in database:
+            a = choose_alpha(lv, [t for t in database if t != held])
+            r = next((r for r in lv if r["traversal"] == held and r["alpha"] == a), None)
+            f = "-" if r is None else f"{100 * r['flagged']:.1f}"
+            print(f"| {held} | {a} | {f} |")
+        print(f"all 9 folds choose alpha {choose_alpha(lv, database)}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows, indent=1))
     print(f"\n{time.perf_counter() - t0:.0f} s")
 
 

@@ -376,7 +376,8 @@ class FilterEvaluation:
             raise ValueError("need at least two database traversals besides the queries")
         ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
         config = mode_error_model_config(config or ErrorModelConfig(), paper)
-        models = fit_models(ws.pair_records(database, source=config.records), config, database)
+        models = fit_models(ws.pair_records(database, source=config.records), config, database,
+                            pairs=ws.pair_records(database, source="pairs"))  # fmt: skip
         clf = fit_condition_classifier(bundle, database, ws.cache_dir)
         return cls(bundle, ws, database, models, clf)
 

@@ -32,7 +32,7 @@ from app.domain.calibration.plots import ece_table_markdown, reliability_diagram
 from app.domain.condition import ConditionClassifier, image_statistics
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.evaluate import score_records
-from app.domain.error_model.fit import fit_error_models, fit_traversal, resolved
+from app.domain.error_model.fit import fit_error_models, fit_traversal, pair_offsets, resolved
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.traversal import TraversalErrorModel
 from app.domain.threads import single_threaded
@@ -208,8 +208,13 @@ def fit_models(
     config: ErrorModelConfig,
     database: Sequence[str],
     fitted_at: str | None = None,
+    pairs: ErrorRecords | None = None,
 ) -> dict[str, TraversalErrorModel]:
     """A model for every database traversal, also those that (almost) never win.
+
+    ``pairs`` (every ordered pair's records, ``Workspace.pair_records(..., source="pairs")``)
+    gives each model the map's between-pair offsets (``data["pair_offsets"]``), what the
+    support flag widens a fix by when only its inliers say it is of another kind.
 
     With ``records="winners"`` a traversal that another one of its lane and condition
     always beats has few records of its own. It gets a model fitted on every
@@ -239,6 +244,10 @@ def fit_models(
         if seen.size:  # its own condition, not the majority of the borrowed records
             model.data["condition"] = str(seen[0])
         models[t] = model
+    if pairs is not None:
+        offsets = pair_offsets(pairs)
+        for model in models.values():
+            model.data["pair_offsets"] = offsets
     return models
 
 
@@ -297,7 +306,8 @@ def heldout_scores(
     (``from_pairs``: the query's run built from its cached pair runs, and each fix's
     support flag from the same runs, extrapolated fixes scored widened)."""
     fit_records = ws.pair_records(database, progress, config.records)
-    models = fit_models(fit_records, config, database, fitted_at=_now())
+    models = fit_models(fit_records, config, database, fitted_at=_now(),
+                        pairs=ws.pair_records(database, source="pairs"))  # fmt: skip
     clf = fit_condition_classifier(ws.bundle, database, ws.cache_dir)
     runs: dict[str, HeldoutRun] = {}
     kinds = [k for k in KINDS if k == "gaussian" or config.gmm]
@@ -475,7 +485,8 @@ def commit_models(
     ws = Workspace.open(bundle, database, stride=pair_stride)
     batch = cross_validate(ws, database, cluster, progress, pair_chunk)
     records = ws.pair_records(database, None, config.records)
-    models = fit_models(records, config, database, fitted_at=_now())
+    models = fit_models(records, config, database, fitted_at=_now(),
+                        pairs=ws.pair_records(database, source="pairs"))  # fmt: skip
     clf = fit_condition_classifier(bundle, database, ws.cache_dir)
     check = _self_check(ws, database, config) if self_check and len(database) >= 3 else {}
     version, staging = store.stage()

@@ -24,10 +24,13 @@ import numpy.typing as npt
 from app.domain.calibration.metrics import CoverageScores
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.support import (
+    DEFAULT_INLIER_ALPHA,
     DEFAULT_SUPPORT_LEVEL,
     Support,
     TraversalFix,
     assess_support,
+    inlier_evidence,
+    pair_offsets_of,
     widen_gaussian,
     widen_gmm,
 )
@@ -58,10 +61,11 @@ def run_support(
     conditions: Mapping[str, str],
     query_condition: Sequence[str | None] | None = None,
     level: float = DEFAULT_SUPPORT_LEVEL,
+    alpha: float | None = DEFAULT_INLIER_ALPHA,
 ) -> RunSupport:
     """Support of every fixed frame of the winner run of ``runs`` (one query traversal's
     pair runs against each database traversal); ``query_condition`` per frame as the
-    service estimates it (default: the run's own)."""
+    service estimates it (default: the run's own); ``alpha`` None: votes only."""
     kpm = np.stack([r.n_kpm for r in runs])
     ok = np.stack([r.ok for r in runs])
     pick = np.where(ok.any(axis=0), np.where(ok, kpm, -1).argmax(axis=0), kpm.argmax(axis=0))
@@ -84,7 +88,13 @@ def run_support(
             xy = to_ego @ (np.asarray(r.fix_xy[i]) - np.asarray(w.fix_xy[i]))
             fixes.append(TraversalFix(m, conditions.get(m, ""), xy, int(r.n_kpm[i]), u.covariance))
         winner = next(f for f in fixes if f.traversal == m_w)
-        out.append(assess_support(winner, [f for f in fixes if f is not winner], level))
+        inliers = offsets = None
+        if alpha is not None:
+            wm = models[m_w]
+            inliers = inlier_evidence(wm.data, wm.group_for(qc[i]), winner.n_kpm, alpha)
+            offsets = pair_offsets_of(wm.data)  # the ego frame, like the records
+        out.append(assess_support(winner, [f for f in fixes if f is not winner], level,
+                                  inliers, offsets))  # fmt: skip
     return RunSupport(tuple(out))
 
 

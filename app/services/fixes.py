@@ -23,6 +23,8 @@ from app.domain.error_model.support import (
     Support,
     TraversalFix,
     assess_support,
+    inlier_evidence,
+    pair_offsets_of,
     widen_gaussian,
     widen_gmm,
 )
@@ -178,7 +180,10 @@ def fix_support(
 
     w = result.winner
     others = [as_fix(c) for t, c in best.items() if t != w.traversal]
-    return assess_support(as_fix(w), others)
+    wm = models.models[w.traversal]
+    inliers = inlier_evidence(wm.data, wm.group_for(condition), w.n_kpm)
+    offsets = pair_offsets_of(wm.data, w.pose.heading)  # into the map frame, like xy
+    return assess_support(as_fix(w), others, inliers=inliers, offsets=offsets)
 
 
 def withheld(loc: Located) -> Located:

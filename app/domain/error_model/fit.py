@@ -52,6 +52,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -65,8 +66,9 @@ from app.domain.error_model.gmm import GmmErrorModel, fit_gmm_cells
 from app.domain.error_model.groups import group_labels
 from app.domain.error_model.persistence import persistent_fraction
 from app.domain.error_model.records import ErrorRecords
+from app.domain.error_model.support import n_kpm_support
 from app.domain.error_model.traversal import TraversalErrorModel
-from app.domain.error_model.wrong_place import right_place_radius, wrong_place_floors
+from app.domain.error_model.wrong_place import far_radius, right_place_radius, wrong_place_floors
 from app.domain.types import FloatArray
 
 __all__ = [
@@ -75,6 +77,7 @@ __all__ = [
     "fit_error_models",
     "fit_traversal",
     "pair_correlation",
+    "pair_offsets",
     "resolved",
     "shrunk_cell",
 ]
@@ -303,6 +306,13 @@ def fit_traversal(
         }
         gmm = GmmErrorModel(key, binning, levels, gmm_cells)
     data = describe_records(records, key, config, binning)
+    # what the support flag's inlier cue judges a fix by (error_model/support.py): the
+    # n_kpm of the cell's own records
+    pid = pair_ids(ok)
+    cues = {g: n_kpm_support(ok.n_kpm[own & (labels == g)], pid[own & (labels == g)])
+            for g in groups}  # fmt: skip
+    cues[POOLED] = n_kpm_support(ok.n_kpm[own], pid[own])
+    data["n_kpm_support"] = cues
     # the share of R that persists, so of the right-place errors when R is theirs
     far = _beyond(records.err_ego, g_floors[0].radius) if separate else None
     data["persistence"] = {  # about the centre each model's noise is taken about
@@ -312,6 +322,39 @@ def fit_traversal(
         "gmm": persistent_fraction(records, key, fit_on=config.fit_on, center="mean"),
     }
     return TraversalErrorModel(key, gaussian, gmm, config, data, fitted_at)
+
+
+MIN_OFFSET_RECORDS = 50  # fixes a pair needs for its median offset to be stored
+
+
+def pair_offsets(
+    records: ErrorRecords, min_records: int = MIN_OFFSET_RECORDS, floor: float = 0.25
+) -> list[dict[str, Any]]:
+    """Every (query, database) traversal pair with at least ``min_records`` fixes: its
+    median ego-frame error (the pair's lane and misalignment offset) and the covariance
+    of its right-place errors about it (beyond the map's wrong-place radius of the
+    deviations, ``wrong_place.far_radius``, left out; eigenvalues at least ``floor``
+    m^2). From every pair's records (``records="pairs"``), not only the winners, so
+    the kinds a map's winners avoid (another lane) are among them; stored as the
+    models' ``data["pair_offsets"]`` by ``pipeline.modelbuild.fit_models``."""
+    ok = records.only_ok()
+    pid = pair_ids(ok)
+    out: list[dict[str, Any]] = []
+    for p in np.unique(pid):
+        e = ok.err_ego[pid == p]
+        if e.shape[0] < min_records:
+            continue
+        o = np.median(e, axis=0)
+        d = e - o
+        norms = np.hypot(d[:, 0], d[:, 1])
+        d = d[norms <= far_radius(norms, floor)]
+        w, v = np.linalg.eigh(np.cov(d.T) if d.shape[0] > 2 else np.eye(2) * floor)
+        cov = (v * np.maximum(w, floor)) @ v.T
+        q, m = str(p).split("\x1f")
+        out.append({"pair": f"{q}->{m}", "n": int(e.shape[0]),
+                    "offset": [round(float(x), 4) for x in o],
+                    "cov": [[round(float(x), 5) for x in row] for row in cov]})  # fmt: skip
+    return out
 
 
 def _beyond(err: FloatArray, radius: float) -> npt.NDArray[np.bool_]:

@@ -25,11 +25,33 @@ and the winner count once: the winner keeps weight 1 - k / (n + 1) for k disagre
 of n votes, each disagreeing fix gets 1 / (n + 1), a component at error -d with that
 fix's model covariance. No factor is tuned: the weights are vote counts and the
 spread is the observed disagreement. A supported fix is returned unchanged.
+
+**Second cue: the winner's inliers against its cell's own records** (:class:`InlierEvidence`).
+The votes need another condition to verify the query, and at night almost none does
+(1-15 % of a night query's frames verify against a day or snow traversal on the fleet
+bundle): a night fix in the lane no night traversal drove has nothing to be compared
+with, and its cell, fitted on same-lane fixes, answers +-2 m for an 8 m error. What it
+does show is its inliers: a traversal of another lane matches with 2-4x fewer (fleet
+bundle, pair runs: same condition, same lane 199-375 at the 10-90 %; other lane
+48-186). So the fix is also judged against the records its own cell (traversal, group)
+was fitted on (``data["n_kpm_support"]``, written by ``fit.py``): ``share`` = the share of
+them with at most the fix's n_kpm. A fix of a kind the cell holds is one more draw of
+those records, so ``share < alpha`` happens at rate alpha for it: alpha is the
+false-flag rate where the map has the kind, chosen by cross-validation over the
+leave-one-out folds (``bench/support_flag.py --alphas``; :data:`DEFAULT_INLIER_ALPHA`).
+Only fewer inliers count (more than the cell has seen is a better match, not another
+kind), and a cell with fewer than :data:`MIN_EVIDENCE_RECORDS` own fixes is not judged
+(its answer is already borrowed across traversals). Such a fix's own answer has no
+evidence behind it, so its share of the widening goes to the map's **between-pair offsets**
+(``data["pair_offsets"]``: every (query, database) traversal pair of the map's records,
+its median error and its scatter about it; same-kind pairs near zero, cross-lane ones
+metres out and more scattered): each pair counts once (no weight chosen); disagreeing
+votes, when there are any, keep their shares as above.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -42,12 +64,100 @@ from app.domain.error_model.contours import (
     sample_mixture,
     sample_with_log_density,
 )
-from app.domain.types import FloatArray, GaussianMixture
+from app.domain.types import FloatArray, GaussianMixture, rotation
 
 SUPPORTED, EXTRAPOLATED = "supported", "extrapolated"
 SUPPORT_STATUSES = (SUPPORTED, EXTRAPOLATED)
 DEFAULT_SUPPORT_LEVEL = 0.997  # the grid's top level: "beyond what the models allow"
+#: the inlier cue's false-flag rate where the map has the fix's kind (module doc); chosen
+#: by leave-one-fold-out cross-validation over the fleet bundle's 9 database folds
+DEFAULT_INLIER_ALPHA = 0.05
+MIN_EVIDENCE_RECORDS = 50  # own fixes a cell needs before the inlier cue judges by it
+EVIDENCE_QUANTILES = 101  # n_kpm quantiles stored per cell (0, 1, ..., 100 %)
 WIDEN_SAMPLES = 4000
+
+
+@dataclass(frozen=True, slots=True)
+class InlierEvidence:
+    """The winner's n_kpm against its cell's own fitting records (module doc).
+
+    share: fraction of the cell's own records with n_kpm <= the fix's; n_records, n_pairs:
+    how many own records (from how many traversal pairs) that share is taken over."""
+
+    n_kpm: int
+    group: str
+    share: float
+    n_records: int
+    n_pairs: int
+    alpha: float
+
+    @property
+    def judged(self) -> bool:
+        return self.n_records >= MIN_EVIDENCE_RECORDS
+
+    @property
+    def below(self) -> bool:
+        """Fewer inliers than all but ``alpha`` of the cell's own records."""
+        return self.judged and self.share < self.alpha
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "n_kpm": int(self.n_kpm),
+            "group": self.group,
+            "share_at_or_below": float(self.share),
+            "cell_records": int(self.n_records),
+            "cell_pairs": int(self.n_pairs),
+            "alpha": float(self.alpha),
+            "judged": bool(self.judged),
+            "below": bool(self.below),
+        }
+
+
+def n_kpm_support(n_kpm: FloatArray, pairs: Sequence[str] | FloatArray) -> dict[str, Any]:
+    """What a cell stores for the inlier cue: quantiles of its own records' n_kpm."""
+    k = np.asarray(n_kpm, float)
+    if k.size == 0:
+        return {"n": 0, "pairs": 0, "quantiles": []}
+    q = np.quantile(k, np.linspace(0.0, 1.0, EVIDENCE_QUANTILES))
+    return {"n": int(k.size), "pairs": int(np.unique(np.asarray(pairs)).size),
+            "quantiles": [float(v) for v in q]}  # fmt: skip
+
+
+def inlier_evidence(
+    data: Mapping[str, Any], group: str | None, n_kpm: int, alpha: float = DEFAULT_INLIER_ALPHA
+) -> InlierEvidence | None:
+    """The inlier cue of a fix of ``n_kpm`` in the cell ``group`` of a model whose file
+    ``data`` holds ``n_kpm_support`` (None: a file from before it)."""
+    cells = data.get("n_kpm_support")
+    label = group or "*"
+    if not isinstance(cells, Mapping):
+        return None
+    cell = cells.get(label)
+    if not isinstance(cell, Mapping):  # no record of the group: nothing to judge by
+        return InlierEvidence(int(n_kpm), label, 1.0, 0, 0, alpha)
+    q = np.asarray(cell.get("quantiles") or [], float)
+    if q.size < 2:
+        return InlierEvidence(int(n_kpm), label, 1.0, int(cell.get("n", 0)), 0, alpha)
+    probs = np.linspace(0.0, 1.0, q.size)
+    # share of records <= n_kpm: the last quantile level whose value is <= n_kpm
+    share = float(probs[q <= n_kpm].max()) if np.any(q <= n_kpm) else 0.0
+    return InlierEvidence(int(n_kpm), label, share, int(cell["n"]), int(cell.get("pairs", 0)),
+                          alpha)  # fmt: skip
+
+
+def pair_offsets_of(
+    data: Mapping[str, Any], heading: float = 0.0
+) -> tuple[FloatArray, FloatArray] | None:
+    """The map's between-pair offsets stored with a model (``fit.pair_offsets``, ego
+    frame): (means (P, 2), covariances (P, 2, 2)) rotated into the frame of ``heading``
+    (0: the ego frame itself); None when absent."""
+    rows = data.get("pair_offsets")
+    if not rows:
+        return None
+    r = rotation(heading)
+    means = np.array([r @ np.asarray(x["offset"], float) for x in rows])
+    covs = np.array([r @ np.asarray(x["cov"], float) @ r.T for x in rows])
+    return means, covs
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +206,15 @@ class Support:
     votes: tuple[SupportVote, ...]
     level: float
     winner: str = ""
+    inliers: InlierEvidence | None = None
+    # the map's between-pair offsets (means (P, 2), covariances (P, 2, 2)), answer's frame
+    offsets: tuple[FloatArray, FloatArray] | None = None
+
+    @property
+    def votes_disagree(self) -> bool:
+        """More of the other conditions' best fixes disagree with the winner than agree."""
+        k = len(self.disagreeing)
+        return k > len(self.votes) - k
 
     @property
     def extrapolated(self) -> bool:
@@ -114,22 +233,48 @@ class Support:
                 f"{k} of {n} other conditions' best fixes disagree with the winner "
                 f"({self.winner}) beyond the models' {self.level:g} region"
             )
+        e = self.inliers
+        if e is not None and e.judged:
+            why += (
+                f"; {e.n_kpm} inliers: {100 * e.share:.0f} % of the {e.n_records} records of "
+                f"its cell had as few (flagged below {100 * e.alpha:g} %)"
+            )
         return {
-            "cue": "per-traversal fixes",
+            "cue": "per-traversal fixes; inliers against the cell's records",
             "level": float(self.level),
             "votes": [v.to_dict() for v in self.votes],
             "disagreeing": k,
             "voting_conditions": n,
+            "inliers": None if e is None else e.to_dict(),
+            "widened_by": self.widened_by,
             "summary": why,
         }
+
+    @property
+    def widened_by(self) -> str | None:
+        """What an extrapolated fix is widened by: "votes", "pair_offsets" (the inlier
+        cue), "votes+pair_offsets" or None (a supported fix)."""
+        if not self.extrapolated:
+            return None
+        parts = []
+        if self.votes_disagree and self.disagreeing:
+            parts.append("votes")
+        e = self.inliers
+        if e is not None and e.below and self.offsets is not None and len(self.offsets[0]):
+            parts.append("pair_offsets")
+        return "+".join(parts) or None
 
 
 def assess_support(
     winner: TraversalFix,
     others: Sequence[TraversalFix],
     level: float = DEFAULT_SUPPORT_LEVEL,
+    inliers: InlierEvidence | None = None,
+    offsets: tuple[FloatArray, FloatArray] | None = None,
 ) -> Support:
-    """:class:`Support` of ``winner`` from the other traversals' best fixes (module doc)."""
+    """:class:`Support` of ``winner`` from the other traversals' best fixes and, when
+    given, the inlier cue and the map's between-pair offsets in the frame of ``xy``
+    (module doc)."""
     limit = -2.0 * np.log1p(-level)  # chi-square quantile, 2 dof
     best: dict[str, TraversalFix] = {}
     for f in others:
@@ -146,26 +291,36 @@ def assess_support(
         votes.append(SupportVote(c, f.traversal, int(f.n_kpm), d, m2, bool(m2 <= limit),
                                  np.asarray(f.covariance, float)))  # fmt: skip
     k = sum(not v.agrees for v in votes)
-    status = EXTRAPOLATED if k > len(votes) - k else SUPPORTED
-    return Support(status, tuple(votes), level, winner.traversal)
+    below = inliers is not None and inliers.below and offsets is not None and len(offsets[0]) > 0
+    status = EXTRAPOLATED if k > len(votes) - k or below else SUPPORTED
+    return Support(status, tuple(votes), level, winner.traversal, inliers, offsets)
 
 
 def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray, FloatArray]]]:
     """(winner's weight, [(weight, error mean (2,), covariance (2, 2))]) of the widening."""
-    n, dis = len(support.votes), support.disagreeing
-    if not support.extrapolated or not dis:
-        return 1.0, []
-    share = 1.0 / (n + 1)
-    return 1.0 - share * len(dis), [(share, -v.offset, v.covariance) for v in dis]
+    by = (support.widened_by or "").split("+")
+    w0: float = 1.0
+    alts: list[tuple[float, FloatArray, FloatArray]] = []
+    if "votes" in by:  # each vote and the winner count once
+        n, dis = len(support.votes), support.disagreeing
+        share = 1.0 / (n + 1)
+        w0, alts = 1.0 - share * len(dis), [(share, -v.offset, v.covariance) for v in dis]
+    if "pair_offsets" in by:  # the winner's cell has no evidence: its share goes to the map's pairs
+        assert support.offsets is not None
+        means, covs = support.offsets
+        alts += [(w0 / len(means), m, c) for m, c in zip(means, covs, strict=True)]
+        w0 = 0.0
+    return w0, alts
 
 
 def _widened_mixture(
     core: GaussianMixture, support: Support, floor: GaussianMixture | None, fw: float = 0.0
 ) -> GaussianMixture:
     w0, alts = alternatives(support)
-    weights = [core.weights * w0] + [np.array([w]) for w, _, _ in alts]
-    means = [core.means] + [m[None, :] for _, m, _ in alts]
-    covs = [core.covs] + [c[None] for _, _, c in alts]
+    keep = [core] if w0 > 0.0 else []  # the pair-offset widening has the winner among them
+    weights = [c.weights * w0 for c in keep] + [np.array([w]) for w, _, _ in alts]
+    means = [c.means for c in keep] + [m[None, :] for _, m, _ in alts]
+    covs = [c.covs for c in keep] + [c[None] for _, _, c in alts]
     mix = GaussianMixture(np.concatenate(weights), np.concatenate(means), np.concatenate(covs))
     if floor is None or fw <= 0.0:
         return mix

@@ -7,14 +7,17 @@ import pytest
 
 from app.domain.error_model.base import Uncertainty
 from app.domain.error_model.config import ErrorModelConfig
-from app.domain.error_model.fit import fit_error_models
+from app.domain.error_model.fit import fit_error_models, pair_offsets
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.support import (
     EXTRAPOLATED,
     SUPPORTED,
     TraversalFix,
+    alternatives,
     assess_support,
+    inlier_evidence,
     inside_widened,
+    pair_offsets_of,
     widen_gaussian,
     widen_gmm,
 )
@@ -98,3 +101,105 @@ def test_a_flagged_fix_gets_a_wider_region_and_a_supported_one_none(
     assert inside_widened(truth_error, wg, wm)["gmm"][i95]
     assert not inside_widened(truth_error, g, m)["gaussian"][i95]
     assert not inside_widened(truth_error, g, m)["gmm"][i95]
+
+
+# -- the inlier cue: the winner's n_kpm against its cell's own records ------------------
+
+
+def _cell_records(n: int, lo: int, hi: int, seed: int = 0) -> ErrorRecords:
+    rng = np.random.default_rng(seed)
+    text = lambda v: np.full(n, v)  # noqa: E731
+    return ErrorRecords(rng.integers(lo, hi, n), rng.normal(scale=0.6, size=(n, 2)),
+                        text("night_1"), text("night_3"), text("night"), text("night"),
+                        text("ok"))  # fmt: skip
+
+
+LANES = (np.array([[0.0, 0.0], [0.0, 4.5], [0.0, -4.5]]), np.stack([0.3 * np.eye(2)] * 3))
+
+
+def test_the_cell_stores_its_inliers_and_judges_a_fix_by_them() -> None:
+    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+    group = model.group_for("night")
+    assert group == "same_condition"
+    mid = inlier_evidence(model.data, group, 300)
+    low = inlier_evidence(model.data, group, 90)
+    assert mid is not None and low is not None
+    assert mid.share == pytest.approx(0.5, abs=0.03) and not mid.below
+    assert low.share == 0.0 and low.below and low.n_records == 3000 and low.n_pairs == 1
+    # a cell without records of its own (no cross-condition fix was ever won) is not judged
+    cross = inlier_evidence(model.data, model.group_for("sunny"), 90)
+    assert cross is not None and not cross.judged and not cross.below
+    assert inlier_evidence({}, group, 90) is None  # a file from before the cue
+
+
+def test_fixes_of_the_cells_kind_are_flagged_at_rate_alpha() -> None:
+    model = fit_error_models(_cell_records(3000, 60, 400), ErrorModelConfig())["night_1"]
+    draws = np.random.default_rng(1).integers(60, 400, 4000)  # the same kind, fresh fixes
+    for alpha in (0.05, 0.1):
+        flags = [inlier_evidence(model.data, "same_condition", int(k), alpha).below  # type: ignore[union-attr]
+                 for k in draws]  # fmt: skip
+        # sd of the rate ~0.005-0.007 (the draws and the 3,000 records' quantile)
+        assert np.mean(flags) == pytest.approx(alpha, abs=0.02)
+
+
+def test_too_few_inliers_with_no_vote_is_flagged_and_widened_by_the_pairs(
+    answers: tuple[Uncertainty, Uncertainty],
+) -> None:
+    g, m = answers
+    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+    weak = inlier_evidence(model.data, "same_condition", 90)
+    strong = inlier_evidence(model.data, "same_condition", 300)
+    flagged = assess_support(WINNER, [], inliers=weak, offsets=LANES)
+    supported = assess_support(WINNER, [], inliers=strong, offsets=LANES)
+    assert flagged.status == EXTRAPOLATED and flagged.widened_by == "pair_offsets"
+    assert supported.status == SUPPORTED and supported.widened_by is None
+    assert flagged.evidence()["inliers"]["below"] is True
+    # without the map's pair offsets (a file from before them) the cue has nothing to
+    # widen by and does not flag
+    assert assess_support(WINNER, [], inliers=weak, offsets=None).status == SUPPORTED
+    # supported fixes are answered exactly as before; flagged ones more widely
+    assert widen_gaussian(g, supported) is g and widen_gmm(m, supported) is m
+    wg, wm = widen_gaussian(g, flagged), widen_gmm(m, flagged)
+    assert g.bounds is not None and wg.bounds is not None
+    i95 = int(np.flatnonzero(np.isclose(g.levels, 0.95))[0])
+    assert wg.bounds[i95] > g.bounds[i95] and wm.equivalent_radii[i95] > m.equivalent_radii[i95]
+    assert np.trace(wg.covariance) > 2 * np.trace(g.covariance)
+    # an error a lane away is inside the widened 0.95 regions, outside the unwidened ones
+    lane_error = np.array([0.1, -4.4])
+    assert inside_widened(lane_error, wg, wm)["gaussian"][i95]
+    assert inside_widened(lane_error, wg, wm)["gmm"][i95]
+    assert not inside_widened(lane_error, g, m)["gaussian"][i95]
+    assert not inside_widened(lane_error, g, m)["gmm"][i95]
+
+
+def test_votes_and_the_inlier_cue_together_keep_the_votes_shares() -> None:
+    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+    weak = inlier_evidence(model.data, "same_condition", 90)
+    others = [fix("sunny_1", "sunny", (0.0, -4.5)), fix("snow_1", "snow", (0.2, -4.4))]
+    s = assess_support(WINNER, others, inliers=weak, offsets=LANES)
+    assert s.widened_by == "votes+pair_offsets"
+    w0, alts = alternatives(s)
+    assert w0 == 0.0 and len(alts) == 2 + 3
+    assert sum(w for w, _, _ in alts) == pytest.approx(1.0)
+    assert [w for w, _, _ in alts[:2]] == pytest.approx([1 / 3, 1 / 3])  # each vote once
+
+
+def test_pair_offsets_are_each_pairs_median_and_scatter() -> None:
+    rng = np.random.default_rng(2)
+    n = 400
+    same = rng.normal(scale=0.3, size=(n, 2))
+    lane = np.array([0.5, 4.5]) + rng.normal(scale=[1.5, 0.8], size=(n, 2))
+    lane[:10] = 300.0  # wrong places do not move the offset or its scatter
+    text = lambda v: np.full(2 * n, v)  # noqa: E731
+    recs = ErrorRecords(np.full(2 * n, 100), np.concatenate([same, lane]),
+                        np.repeat(["a", "b"], n), text("q"), text("day"), text("day"),
+                        text("ok"))  # fmt: skip
+    rows = {r["pair"]: r for r in pair_offsets(recs)}
+    assert set(rows) == {"q->a", "q->b"}
+    assert rows["q->a"]["offset"] == pytest.approx([0.0, 0.0], abs=0.05)
+    assert rows["q->b"]["offset"] == pytest.approx([0.5, 4.5], abs=0.2)
+    cov = np.asarray(rows["q->b"]["cov"])
+    assert np.sqrt(np.diag(cov)) == pytest.approx([1.5, 0.8], rel=0.15)
+    means, covs = pair_offsets_of({"pair_offsets": list(rows.values())}, np.pi / 2)  # type: ignore[misc]
+    assert means[1] == pytest.approx([-4.5, 0.5], abs=0.2)  # rotated into the map frame
+    assert pair_offsets(recs, min_records=n + 1) == []
