@@ -54,6 +54,18 @@ def has_partner(bundle: MapBundle, held: str, rest: Sequence[str]) -> bool | Non
     return any(bundle.info(t).condition == cond and np.sign(lat.get(t, 0)) == side for t in rest)
 
 
+_FITS: dict[tuple[str, ...], tuple[Any, Any]] = {}
+
+
+def _fitted(ws: Workspace, rest: tuple[str, ...], config: ErrorModelConfig) -> tuple[Any, Any]:
+    """Models and condition classifier fitted on ``rest`` (once: the drives share them)."""
+    if rest not in _FITS:
+        models = fit_models(ws.pair_records(rest, source=config.records), config, rest,
+                            pairs=ws.pair_records(rest, source="pairs"))  # fmt: skip
+        _FITS[rest] = (models, fit_condition_classifier(ws.bundle, rest, ws.cache_dir))
+    return _FITS[rest]
+
+
 def fold_row(
     ws: Workspace,
     held: str,
@@ -62,9 +74,7 @@ def fold_row(
     levels: Sequence[float],
     alphas: Sequence[float | None] = (DEFAULT_INLIER_ALPHA,),
 ) -> list[dict[str, Any]]:
-    models = fit_models(ws.pair_records(rest, source=config.records), config, rest,
-                        pairs=ws.pair_records(rest, source="pairs"))  # fmt: skip
-    clf = fit_condition_classifier(ws.bundle, rest, ws.cache_dir)
+    models, clf = _fitted(ws, tuple(rest), config)
     recs = ws.heldout_records(held, rest, clf, from_pairs=True)
     pairs = ws.pair_runs(held, rest)
     out = []

@@ -122,12 +122,32 @@ class SupportVoteOut(Closed):
     agrees: bool = Field(description="mahalanobis2 within the chi-square quantile of level")
 
 
+class InlierEvidenceOut(Closed):
+    n_kpm: int = Field(description="the winner's verified inliers")
+    group: str = Field(description="the winner's model cell it is judged in")
+    share_at_or_below: float = Field(
+        description="share of that cell's own fitting records with at most n_kpm inliers"
+    )
+    cell_records: int
+    cell_pairs: int = Field(description="traversal pairs those records come from")
+    alpha: float = Field(description="flagged when share_at_or_below < alpha")
+    judged: bool = Field(description="false: the cell has too few own records to judge by")
+    below: bool
+
+
 class SupportEvidenceOut(Closed):
-    cue: Literal["per-traversal fixes"]
+    cue: Literal["per-traversal fixes + inliers"]
     level: float = Field(description="the region the votes are judged against")
     votes: list[SupportVoteOut] = Field(description="one per other condition that verified")
     disagreeing: int
     voting_conditions: int
+    inliers: InlierEvidenceOut | None = Field(
+        description="the winner's inliers against its cell's records (null: a model file "
+        "from before the cue)"
+    )
+    widened_by: Literal["votes", "pair_offsets", "votes+pair_offsets"] | None = Field(
+        description="what an extrapolated fix's regions are widened by (null: supported)"
+    )
     summary: str
 
 
@@ -135,8 +155,9 @@ class SupportOut(Closed):
     """Whether the map holds training evidence of this fix's kind (docs/service.md)."""
 
     status: Literal["supported", "extrapolated"] = Field(
-        description="extrapolated: most other conditions' best fixes contradict the winner; "
-        "its regions are widened by their offsets"
+        description="extrapolated: most other conditions' best fixes contradict the winner "
+        "(its regions widened by their offsets), or it has fewer inliers than all but alpha "
+        "of its model cell's records (widened by the map's between-pair offsets)"
     )
     evidence: SupportEvidenceOut
 

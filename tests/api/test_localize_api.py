@@ -56,7 +56,7 @@ def test_localize_a_map_image(client: TestClient, gardens_point_map: Path) -> No
     assert d["condition"]["estimated"] == "day"
     # day_right and night_right share the place's position: the fixes agree
     assert d["support"]["status"] == "supported"
-    assert d["support"]["evidence"]["cue"] == "per-traversal fixes"
+    assert d["support"]["evidence"]["cue"] == "per-traversal fixes + inliers"
     metrics = client.get("/metrics").text
     assert 'credloc_fix_support_total{status="supported"}' in metrics
     assert "credloc_extrapolated_fraction" in metrics

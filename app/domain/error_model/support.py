@@ -240,7 +240,7 @@ class Support:
                 f"its cell had as few (flagged below {100 * e.alpha:g} %)"
             )
         return {
-            "cue": "per-traversal fixes; inliers against the cell's records",
+            "cue": "per-traversal fixes + inliers",
             "level": float(self.level),
             "votes": [v.to_dict() for v in self.votes],
             "disagreeing": k,
