@@ -37,8 +37,8 @@ bundle, pair runs: same condition, same lane 199-375 at the 10-90 %; other lane
 was fitted on (``data["n_kpm_support"]``, written by ``fit.py``): ``share`` = the share of
 them with at most the fix's n_kpm. A fix of a kind the cell holds is one more draw of
 those records, so ``share < alpha`` happens at rate alpha for it: alpha is the
-false-flag rate where the map has the kind, chosen by cross-validation over the
-leave-one-out folds (``bench/support_flag.py --alphas``; :data:`DEFAULT_INLIER_ALPHA`).
+false-flag rate where the map has the kind, to be chosen by cross-validation over
+the leave-one-out folds (``bench/support_flag.py --alphas``; :data:`DEFAULT_INLIER_ALPHA`).
 Only fewer inliers count (more than the cell has seen is a better match, not another
 kind), and a cell with fewer than :data:`MIN_EVIDENCE_RECORDS` own fixes is not judged
 (its answer is already borrowed across traversals). Such a fix's own answer has no
@@ -69,8 +69,10 @@ from app.domain.types import FloatArray, GaussianMixture, rotation
 SUPPORTED, EXTRAPOLATED = "supported", "extrapolated"
 SUPPORT_STATUSES = (SUPPORTED, EXTRAPOLATED)
 DEFAULT_SUPPORT_LEVEL = 0.997  # the grid's top level: "beyond what the models allow"
-#: the inlier cue's false-flag rate where the map has the fix's kind (module doc); chosen
-#: by leave-one-fold-out cross-validation over the fleet bundle's 9 database folds
+#: the inlier cue's false-flag rate where the map has the fix's kind (module doc). 0.05:
+#: half the 10 % the flag may cost there; on the fleet bundle's night_2 fold 0.01-0.10
+#: flag 99.0-100 % and 0.02 adds no flag on the 15 held-out drives. The
+#: leave-one-fold-out choice is ``bench/support_flag.py --alphas`` (not run to the end yet)
 DEFAULT_INLIER_ALPHA = 0.05
 MIN_EVIDENCE_RECORDS = 50  # own fixes a cell needs before the inlier cue judges by it
 EVIDENCE_QUANTILES = 101  # n_kpm quantiles stored per cell (0, 1, ..., 100 %)
