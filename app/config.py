@@ -86,6 +86,14 @@ class SessionSettings(BaseModel):
     idempotency_window_s: float = Field(
         300.0, gt=0, le=7 * 86400, description="how long an Idempotency-Key's reply is kept"
     )
+    in_progress_lease_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="how long a frame being localized holds its Idempotency-Key: a re-send "
+        "meanwhile is 409 idempotency_key_in_progress; a replica that dies mid-frame "
+        "blocks its key this long at most",
+    )
 
 
 class UiSettings(BaseModel):

@@ -104,7 +104,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 def session_store(settings: Settings) -> MemorySessionStore | RedisSessionStore:
     s = settings.sessions
     return make_session_store(
-        settings.session_store, s.ttl_seconds, s.history_length, s.idempotency_window_s
+        settings.session_store,
+        s.ttl_seconds,
+        s.history_length,
+        s.idempotency_window_s,
+        s.in_progress_lease_s,
     )
 
 

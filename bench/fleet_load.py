@@ -101,7 +101,7 @@ async def send(
         try:
             r = await client.request(**request)
             run.attempts.append(Attempt(t, route, r.status_code, run.now() - t))
-            if r.status_code not in RETRY_STATUS:
+            if r.status_code not in RETRY_STATUS and not in_progress(r):
                 return r, tries
         except httpx.HTTPError as exc:
             run.attempts.append(Attempt(t, route, type(exc).__name__, run.now() - t))
@@ -109,6 +109,17 @@ async def send(
             return None, tries
         await asyncio.sleep(delay)
         delay = min(1.0, delay * 2)
+
+
+def in_progress(r: httpx.Response) -> bool:
+    """409 idempotency_key_in_progress: the first try of this update is still being
+    processed (a replica is slow, or died mid-frame and its claim runs out): ask again."""
+    if r.status_code != 409:
+        return False
+    try:
+        return bool(r.json()["error"]["code"] == "idempotency_key_in_progress")
+    except (ValueError, KeyError, TypeError):
+        return False
 
 
 def fix_body(k: int, t: float, lane: float) -> dict[str, Any]:

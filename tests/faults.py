@@ -1,11 +1,12 @@
 """Fault injection for session-store tests: a loopback TCP proxy in front of Redis that
-cuts a connection at a chosen point of a transaction.
+cuts a connection at a chosen point of a commit.
 
 ``RedisCutter(redis_port)`` listens on its own port; point a store at ``cutter.url``.
-``cut_after_exec()`` arms it: the next ``EXEC`` a client sends is passed to Redis, which
-runs it, and the connection is then closed without passing the reply back (the commit
+``cut_after_exec()`` arms it: the next commit a client sends (an ``EXEC``, or an
+``EVAL``: the session store commits with a script) is passed to Redis, which runs
+it, and the connection is then closed without passing the reply back (the commit
 landed, its reply is lost). ``cut_before_exec()`` closes it instead of passing the
-``EXEC`` on (the commit never ran). ``refuse(seconds)`` answers new connections by
+commit on (it never ran). ``refuse(seconds)`` answers new connections by
 closing them for a while (Redis cannot be asked whether a commit landed).
 """
 
@@ -14,8 +15,11 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from collections.abc import Callable
 
-EXEC = b"$4\r\nEXEC\r\n"  # RESP encoding of the EXEC command, as redis-py sends it
+# RESP encodings of the commit commands, as redis-py sends them
+COMMITS = (b"$4\r\nEXEC\r\n", b"$4\r\nEVAL\r\n")
+TAIL = max(map(len, COMMITS))
 
 
 class RedisCutter:
@@ -24,6 +28,7 @@ class RedisCutter:
         self._listener = socket.create_server(("127.0.0.1", 0))
         self.port = self._listener.getsockname()[1]
         self._mode: str | None = None  # "after" | "before" | None
+        self._then: Callable[[], None] | None = None
         self._refuse_until = 0.0
         self._lock = threading.Lock()
         self.cuts = 0
@@ -34,8 +39,10 @@ class RedisCutter:
     def url(self) -> str:
         return f"redis://127.0.0.1:{self.port}/0"
 
-    def cut_after_exec(self) -> None:
-        self._mode = "after"
+    def cut_after_exec(self, then: Callable[[], None] | None = None) -> None:
+        """``then``: run once the commit has run, before the connection is closed (e.g.
+        another replica's write landing on top of it)."""
+        self._mode, self._then = "after", then
 
     def cut_before_exec(self) -> None:
         self._mode = "before"
@@ -72,15 +79,18 @@ class RedisCutter:
         tail = b""
         try:
             while data := client.recv(65536):
-                seen = EXEC in tail + data
-                tail = data[-len(EXEC) :]
+                seen = any(c in tail + data for c in COMMITS)
+                tail = data[-TAIL:]
                 mode = self._take() if seen and self._mode is not None else None
                 if mode == "before":
                     break
-                state["muted"] = mode == "after"  # nothing from here on reaches the client
+                if mode == "after":  # nothing from here on reaches the client
+                    state["muted"], state["then"], self._then = True, self._then, None
                 upstream.sendall(data)
                 if mode == "after":
-                    time.sleep(0.2)  # Redis runs the transaction; its reply is dropped
+                    # the rest of the command (a script's commit spans TCP segments) for
+                    # 0.2 s: Redis runs it, its reply is dropped
+                    _forward_for(client, upstream, 0.2)
                     break
         except OSError:
             pass
@@ -89,12 +99,27 @@ class RedisCutter:
     def _to_client(self, client: socket.socket, upstream: socket.socket, state: dict) -> None:
         try:
             while data := upstream.recv(65536):
-                if state["muted"]:
+                if state["muted"]:  # the commit's reply: it ran
+                    if state.get("then") is not None:
+                        state["then"]()
                     break
                 client.sendall(data)
         except OSError:
             pass
         _close(client, upstream)
+
+
+def _forward_for(client: socket.socket, upstream: socket.socket, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        client.settimeout(left)
+        try:
+            data = client.recv(65536)
+        except TimeoutError:
+            return
+        if not data:
+            return
+        upstream.sendall(data)
 
 
 def _close(*socks: socket.socket) -> None:

@@ -1,4 +1,7 @@
-"""Dependency aliases: routes receive the heavy objects the lifespan built."""
+"""Dependency aliases: routes receive the heavy objects the lifespan built.
+
+The getters are ``async``: FastAPI runs a plain ``def`` dependency in the thread pool,
+a thread round trip per request for an attribute read."""
 
 from __future__ import annotations
 
@@ -12,11 +15,11 @@ from app.services.runtime import MapRuntime
 from app.services.sessions import SessionService
 
 
-def get_app_settings(request: Request) -> Settings:
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_runtime(request: Request) -> MapRuntime:
+async def get_runtime(request: Request) -> MapRuntime:
     runtime = getattr(request.app.state, "runtime", None)
     if runtime is None:
         raise ModelNotReady("the map is not loaded yet")
@@ -27,7 +30,7 @@ SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 RuntimeDep = Annotated[MapRuntime, Depends(get_runtime)]
 
 
-def get_sessions(request: Request) -> SessionService:
+async def get_sessions(request: Request) -> SessionService:
     return request.app.state.sessions
 
 

@@ -17,7 +17,7 @@ from app.config import REPO_ROOT
 from app.domain import errors as de
 from app.domain.filters.config import FilterStateError
 from app.storage.bundle import BundleError
-from app.storage.sessions import IdempotencyKeyReused, SessionStoreUnavailable
+from app.storage.sessions import IdempotencyKeyReused, SessionStoreUnavailable, UpdateInProgress
 
 log = logging.getLogger("credloc.api")
 # routes whose body is a multipart upload: anything else sent there is 415, not 422
@@ -40,6 +40,7 @@ STATUS_BY_ERROR: list[tuple[type[Exception], int]] = [
     (de.SessionConflict, 409),
     (de.InvalidInput, 422),
     (IdempotencyKeyReused, 422),
+    (UpdateInProgress, 409),
     (FilterStateError, 422),
     (de.ModelNotReady, 503),
     (SessionStoreUnavailable, 503),
@@ -102,7 +103,12 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _domain(request: Request, exc: de.CredlocError) -> JSONResponse:
         if isinstance(exc, SessionStoreUnavailable):
             request.app.state.metrics.observe_store_error(exc)
-        return JSONResponse(error_body(exc.code, exc.message, exc.detail), _status_for(exc))
+        headers = None
+        if isinstance(exc, UpdateInProgress):
+            headers = {"Retry-After": str(exc.retry_after_s)}
+        return JSONResponse(
+            error_body(exc.code, exc.message, exc.detail), _status_for(exc), headers
+        )
 
     @app.exception_handler(BundleError)
     async def _bundle(_: Request, exc: BundleError) -> JSONResponse:

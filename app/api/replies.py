@@ -346,6 +346,20 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {s: {"model": ErrorOut, "description": ERROR_STATUSES.get(s, "error")} for s in statuses}
 
 
+IN_PROGRESS_409 = {
+    "model": ErrorOut,
+    "description": "conflict: a timestamp older than the session's last, or (code "
+    "idempotency_key_in_progress) a re-send whose first request with this Idempotency-Key "
+    "is still being processed: re-send it after Retry-After seconds to get its answer",
+    "headers": {
+        "Retry-After": {
+            "description": "seconds (with idempotency_key_in_progress)",
+            "schema": {"type": "integer", "minimum": 1},
+        }
+    },
+}
+
+
 # -- admin jobs and map versions ----------------------------------------------------
 class JobAccepted(Closed):
     job_id: str

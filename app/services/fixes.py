@@ -255,7 +255,9 @@ def located_to_dict(loc: Located, model: str = "both") -> dict[str, Any]:
     when ``model == "gmm"`` (``uncertainty.model`` says which).
     """
     out = result_to_dict(loc.result)
-    out["timings_ms"] = loc.timings_ms
+    # a copy: the session routes add the filter stage to ``loc.timings_ms`` (for /metrics)
+    # after the update is stored, and a replayed answer must equal the first one
+    out["timings_ms"] = dict(loc.timings_ms)
     out["error_model_version"] = loc.error_model_version
     out["map_version"] = loc.map_version
     out["condition"] = {"estimated": loc.condition, "probabilities": loc.condition_probabilities}

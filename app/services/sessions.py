@@ -36,9 +36,11 @@ from app.domain.filters.credibility import belief_position, credible_area
 from app.domain.filters.integrity import chi2_threshold
 from app.domain.filters.start import Anchor, motion_between, unknown_motion
 from app.domain.types import Measurement
-from app.storage.session_feed import SessionFeed
+from app.storage.redis_sessions import RedisSessionStore
+from app.storage.session_feed import RedisFeed, SessionFeed
 from app.storage.sessions import (
     Change,
+    Claim,
     Committed,
     History,
     Idempotency,
@@ -162,6 +164,14 @@ class SessionService:
         """The stored answer if ``idem`` was applied to this session within the window."""
         return self.store.replay(session_id, idem)
 
+    def begin(self, session_id: str, idem: Idempotency) -> Committed | Claim:
+        """Before an expensive update: the stored answer, or a claim on the key (a
+        re-send while it is held is :class:`UpdateInProgress`); ``release`` it after."""
+        return self.store.begin(session_id, idem)
+
+    def release(self, claim: Claim) -> None:
+        self.store.release(claim)
+
     # -- updates ----------------------------------------------------------------------
     def _commit(
         self,
@@ -178,9 +188,21 @@ class SessionService:
             new = mutate(old)
             return Change(new, dict(out), history_entry(kind, timestamp, out))
 
+        feed, store = self.feed, self.store
+        if (
+            isinstance(feed, RedisFeed)
+            and isinstance(store, RedisSessionStore)
+            and feed.url == store.url
+        ):
+            # the commit script publishes the event: no round trip of its own
+
+            def announce(pending: Committed) -> tuple[str, str]:
+                return feed.message(session_id, feed_event(pending, kind, timestamp, out, idem))
+
+            return store.commit(session_id, change, idem, announce)
         done = self.store.commit(session_id, change, idem)
-        if self.feed is not None and not done.replayed and done.record is not None:
-            self.feed.publish(session_id, feed_event(done, kind, timestamp, out, idem))
+        if feed is not None and not done.replayed and done.record is not None:
+            feed.publish(session_id, feed_event(done, kind, timestamp, out, idem))
         return done
 
     def events(self, session_id: str, after: int = 0) -> list[dict[str, Any]]:

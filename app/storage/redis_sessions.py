@@ -6,14 +6,17 @@ Keys (``prefix`` is ``credloc:session:``, ``base`` the prefix without its last c
 * ``{base}-history:{id}``: a list of history entries, oldest first, capped at
   ``history_length`` and expiring with the record;
 * ``{base}-idem:{id}:{key}``: the reply given to an idempotency key, kept for
-  ``idempotency_window_s``.
+  ``idempotency_window_s``;
+* ``{base}-claim:{id}:{key}``: a key held by the request processing it (a frame being
+  localized, :meth:`RedisSessionStore.begin`), for at most ``claim_lease_s``.
 
-An update is an optimistic check-and-set: ``WATCH`` the record, read it (and the key's
-stored reply: a key already applied is answered from it and nothing is written), run the
-change, then ``MULTI`` / ``SET`` record / ``RPUSH`` + ``LTRIM`` history / ``SET`` key
-reply / ``EXEC``. All three are written in one transaction, and a key's reply is only ever
-written with the record, so watching the record covers both: two replicas applying the
-same key at once commit once, and the loser re-reads and answers the replay. When Redis
+An update is an optimistic check-and-set in two round trips: one pipelined read of the
+record and the key's stored reply (a key already applied is answered from it and
+nothing is written), the change computed here, then one Lua script (:data:`COMMIT`) that
+writes only if the record is still the one read: the record, its history entry (``RPUSH``
++ ``LTRIM``) and the key's reply, atomically. A key's reply is only ever written with the
+record, so comparing the record covers both: two replicas applying the same key at once
+commit once, and the loser re-reads and answers the replay. When Redis
 does not answer, every call raises :class:`SessionStoreUnavailable` (HTTP 503) within
 ``timeout_s``; an update that fails so has not been applied, unless the error's detail
 says its outcome is unknown (the connection broke during the commit and Redis could not
@@ -23,18 +26,21 @@ be asked afterwards). Re-sending such an update with its idempotency key is safe
 from __future__ import annotations
 
 import json
+import uuid
 from collections.abc import Callable
 from typing import Any
 
 from app.domain.errors import SessionConflict, UnknownSession
 from app.storage.session_records import (
     Change,
+    Claim,
     Committed,
     History,
     Idempotency,
     SessionRecord,
     SessionStoreUnavailable,
     bump,
+    held_by_another,
     page,
     replay_of,
     stamped,
@@ -43,10 +49,48 @@ from app.storage.session_records import (
 
 Mutator = Callable[[SessionRecord], SessionRecord]
 Changer = Callable[[SessionRecord], Change]
+# KEYS: record, key reply, key claim. ARGV: the claim's value (token and digest), its
+# lease (ms). Returns {0} (no session), {1, reply} (the key was applied), {2} (claimed)
+# or {3, claim, ms left} (another request holds the key).
+BEGIN = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return {0} end
+local seen = redis.call('GET', KEYS[2])
+if seen then return {1, seen} end
+if redis.call('SET', KEYS[3], ARGV[1], 'NX', 'PX', ARGV[2]) then return {2} end
+return {3, redis.call('GET', KEYS[3]), redis.call('PTTL', KEYS[3])}
+"""
+# KEYS: key claim. ARGV: the claim's value. Deletes the claim if it is still this one.
+RELEASE = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+return 0
+"""
+# the (channel, message) a commit publishes, from the update as it will be committed
+Announcer = Callable[[Committed], tuple[str, str]]
+
+# KEYS: record, history, key reply. ARGV: the record as read, the new record, its TTL
+# (ms), the history entry ("" for none), the history length, the key's reply ("" for no
+# key), the key's window (ms), a channel and message to publish ("" for none). Returns 1
+# (written), -1 (the record changed since it was read, or the key was applied meanwhile:
+# re-read) or 0 (the session is gone).
+COMMIT = """
+local current = redis.call('GET', KEYS[1])
+if not current then return 0 end
+if current ~= ARGV[1] then return -1 end
+if ARGV[6] ~= '' and redis.call('EXISTS', KEYS[3]) == 1 then return -1 end
+redis.call('SET', KEYS[1], ARGV[2], 'PX', ARGV[3])
+if ARGV[4] ~= '' then
+  redis.call('RPUSH', KEYS[2], ARGV[4])
+  redis.call('LTRIM', KEYS[2], -tonumber(ARGV[5]), -1)
+  redis.call('PEXPIRE', KEYS[2], ARGV[3])
+end
+if ARGV[6] ~= '' then redis.call('SET', KEYS[3], ARGV[6], 'PX', ARGV[7]) end
+if ARGV[8] ~= '' then redis.call('PUBLISH', ARGV[8], ARGV[9]) end
+return 1
+"""
 
 
 class RedisSessionStore:
-    """Redis-backed store; optimistic check-and-set makes updates safe across replicas.
+    """Redis-backed store; a compare-and-set script makes updates safe across replicas.
 
     redis-py's own retries are off: re-sending a ``SET NX``, ``DEL`` or ``EXEC`` whose
     first try landed before the connection broke would report a conflict, an unknown
@@ -64,12 +108,14 @@ class RedisSessionStore:
         timeout_s: float = 2.0,
         history_length: int = 1000,
         idempotency_window_s: float = 300.0,
+        claim_lease_s: float = 10.0,
     ):
         import redis
         from redis.backoff import NoBackoff
         from redis.retry import Retry
 
         self._redis_mod = redis
+        self.url = url
         self.client = redis.Redis.from_url(
             url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
             retry=Retry(NoBackoff(), 0),
@@ -81,6 +127,7 @@ class RedisSessionStore:
         self.history_length = history_length
         self.idempotency_window_s = idempotency_window_s
         self._window_ms = max(1, int(idempotency_window_s * 1000))
+        self._lease_ms = max(1, int(claim_lease_s * 1000))
 
     def _key(self, session_id: str) -> str:
         return f"{self.prefix}{session_id}"
@@ -90,6 +137,9 @@ class RedisSessionStore:
 
     def _idem_key(self, session_id: str, key: str) -> str:
         return f"{self._base}-idem:{session_id}:{key}"
+
+    def _claim_key(self, session_id: str, key: str) -> str:
+        return f"{self._base}-claim:{session_id}:{key}"
 
     def _unavailable(
         self, exc: Exception, outcome: str = "not_applied", **detail: Any
@@ -171,37 +221,69 @@ class RedisSessionStore:
             raise UnknownSession(f"no session {session_id!r} (never created, deleted or expired)")
         return None if seen is None else replay_of(session_id, json.loads(seen), idem)
 
-    def commit(self, session_id: str, fn: Changer, idem: Idempotency | None = None) -> Committed:
+    def begin(self, session_id: str, idem: Idempotency) -> Committed | Claim:
+        """Before an expensive update (a frame's localization): the stored answer if the
+        key was applied, else a claim on the key for ``claim_lease_s``; another request
+        holding it is :class:`UpdateInProgress` (or 422 for another body). One round trip."""
+        claim = Claim(session_id, idem.key, uuid.uuid4().hex, idem.digest)
+        value = json.dumps({"token": claim.token, "digest": idem.digest})
+        keys = (self._key(session_id), self._idem_key(session_id, idem.key),
+                self._claim_key(session_id, idem.key))  # fmt: skip
+        got = self._call(lambda: self.client.eval(BEGIN, len(keys), *keys, value, self._lease_ms))
+        if got[0] == 0:
+            raise UnknownSession(f"no session {session_id!r} (never created, deleted or expired)")
+        if got[0] == 1:
+            return replay_of(session_id, json.loads(got[1]), idem)
+        if got[0] == 3:
+            held = json.loads(got[1])
+            if held["token"] != claim.token:  # (ours: a retried call whose reply was lost)
+                raise held_by_another(session_id, idem, held["digest"], int(got[2]) / 1000)
+        return claim
+
+    def release(self, claim: Claim) -> None:
+        """Give the key back (the update is committed or failed); the lease ends it anyway."""
+        value = json.dumps({"token": claim.token, "digest": claim.digest})
+        key = self._claim_key(claim.session_id, claim.key)
+        try:
+            self._call(lambda: self.client.eval(RELEASE, 1, key, value))
+        except SessionStoreUnavailable:
+            pass  # it expires with its lease
+
+    def commit(
+        self,
+        session_id: str,
+        fn: Changer,
+        idem: Idempotency | None = None,
+        announce: Announcer | None = None,
+    ) -> Committed:
+        """``fn``'s change, applied once; ``announce``: a message the commit publishes
+        (the live feed's, when it shares this Redis) in the same script, so an update is
+        announced exactly when it is written, without a round trip of its own."""
         key = self._key(session_id)
         ikey = None if idem is None else self._idem_key(session_id, idem.key)
         broken = 0  # connections lost so far (one is retried: a pooled one found dead)
         for _ in range(self.retries):
             new: SessionRecord | None = None  # set once the commit is under way
             change: Change | None = None
-            with self.client.pipeline() as pipe:
-                try:
-                    pipe.watch(key)
-                    raw = pipe.get(key)
-                    if raw is None:
-                        raise UnknownSession(f"no session {session_id!r}")
-                    if ikey is not None and (seen := pipe.get(ikey)) is not None:
-                        assert idem is not None
-                        return replay_of(session_id, json.loads(seen), idem)
-                    old = SessionRecord.from_json(raw)
-                    change = fn(old)
-                    pending = bump(old, change.record)
-                    pipe.multi()
-                    self._write(pipe, pending, change, idem)
-                    new = pending
-                    pipe.execute()
-                    return Committed(session_id, new.revision, change.reply, record=new)
-                except self._redis_mod.WatchError as exc:
-                    # redis-py also reports a connection broken while watching as WatchError
-                    if not isinstance(exc.__context__, self._redis_mod.RedisError):
-                        continue  # another replica wrote first: re-read and re-apply
-                    lost: Exception = exc.__context__
-                except self._redis_mod.RedisError as exc:
-                    lost = exc
+            try:
+                raw, seen = self._read(key, ikey)
+                if raw is None:
+                    raise UnknownSession(f"no session {session_id!r}")
+                if seen is not None:
+                    assert idem is not None
+                    return replay_of(session_id, json.loads(seen), idem)
+                old = SessionRecord.from_json(raw)
+                change = fn(old)
+                new = bump(old, change.record)
+                done = Committed(session_id, new.revision, change.reply, record=new)
+                written = self._write(raw, new, change, idem, announce and announce(done))
+                if written == 1:
+                    return done
+                if written == 0:
+                    raise UnknownSession(f"no session {session_id!r}")
+                continue  # another replica wrote first: re-read and re-apply (or replay)
+            except self._redis_mod.RedisError as exc:
+                lost: Exception = exc
             if new is not None and change is not None:  # did the commit land before it broke?
                 landed = self._landed(key, new, change, idem)
                 if isinstance(landed, Committed):
@@ -217,20 +299,39 @@ class RedisSessionStore:
                 raise self._unavailable(lost) from lost
         raise SessionConflict(f"session {session_id!r}: too many concurrent updates, retry")
 
+    def _read(self, key: str, ikey: str | None) -> tuple[bytes | None, bytes | None]:
+        """The record and the key's stored reply, in one round trip."""
+        if ikey is None:
+            return self.client.get(key), None  # type: ignore[return-value]
+        pipe = self.client.pipeline(transaction=False)
+        pipe.get(key)
+        pipe.get(ikey)
+        raw, seen = pipe.execute()
+        return raw, seen
+
     def _write(
-        self, pipe: Any, new: SessionRecord, change: Change, idem: Idempotency | None
-    ) -> None:
-        """Queue the record, its history entry and the key's reply (inside MULTI)."""
-        pipe.set(self._key(new.id), new.to_json(), px=self.ttl_ms)
+        self,
+        raw: bytes,
+        new: SessionRecord,
+        change: Change,
+        idem: Idempotency | None,
+        message: tuple[str, str] | None = None,
+    ) -> int:
+        """The record, its history entry and the key's reply, if the record is still
+        ``raw``, and ``message`` published (:data:`COMMIT`'s answer)."""
         entry = stamped(change, new, idem)
-        if entry is not None and self.history_length > 0:
-            hkey = self._history_key(new.id)
-            pipe.rpush(hkey, json.dumps(entry, separators=(",", ":")))
-            pipe.ltrim(hkey, -self.history_length, -1)
-            pipe.pexpire(hkey, self.ttl_ms)
-        if idem is not None:
-            reply = json.dumps(stored_reply(new, change, idem), separators=(",", ":"))
-            pipe.set(self._idem_key(new.id, idem.key), reply, px=self._window_ms)
+        keep = entry is not None and self.history_length > 0
+        compact = (",", ":")
+        reply = (
+            "" if idem is None else json.dumps(stored_reply(new, change, idem), separators=compact)
+        )
+        ikey = self._key(new.id) if idem is None else self._idem_key(new.id, idem.key)
+        keys = (self._key(new.id), self._history_key(new.id), ikey)
+        args = (raw, new.to_json(), self.ttl_ms, json.dumps(entry, separators=compact) if keep else "",
+                self.history_length, reply, self._window_ms, *(message or ("", "")))  # fmt: skip
+        # EVAL, not EVALSHA: Redis caches the compiled script by its digest, and a
+        # restarted Redis (which forgot it) needs no NOSCRIPT round trip
+        return int(self.client.eval(COMMIT, len(keys), *keys, *args))
 
     def _landed(
         self, key: str, new: SessionRecord, change: Change, idem: Idempotency | None

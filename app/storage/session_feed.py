@@ -100,9 +100,14 @@ class RedisFeed:
         self._pub = redis.Redis.from_url(url, socket_timeout=timeout_s,
                                          socket_connect_timeout=timeout_s, retry=None)  # fmt: skip
 
+    def message(self, session_id: str, event: dict[str, Any]) -> tuple[str, str]:
+        """The channel and message :meth:`publish` sends (a Redis session store on the
+        same server publishes it with the commit instead)."""
+        return CHANNEL + session_id, json.dumps(event)
+
     def publish(self, session_id: str, event: dict[str, Any]) -> None:
         try:
-            self._pub.publish(CHANNEL + session_id, json.dumps(event))
+            self._pub.publish(*self.message(session_id, event))
         except Exception as exc:  # the update is committed; streams catch up from history
             log.warning("session feed publish failed for %s: %s", session_id, exc)
 

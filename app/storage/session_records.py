@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from app.domain.errors import CredlocError, SessionConflict
@@ -31,6 +31,18 @@ class IdempotencyKeyReused(CredlocError):
     """An idempotency key sent again with a different request body."""
 
     code = "idempotency_key_reused"
+
+
+class UpdateInProgress(CredlocError):
+    """A re-send of an update whose first request is still being processed (a frame
+    still being localized): answered 409 with ``Retry-After`` instead of doing the work
+    twice. ``retry_after_s``: when to ask again."""
+
+    code = "idempotency_key_in_progress"
+
+    def __init__(self, message: str, detail: Any = None, retry_after_s: int = 1) -> None:
+        super().__init__(message, detail=detail)
+        self.retry_after_s = retry_after_s
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,7 +67,10 @@ class SessionRecord:
     stats: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), separators=(",", ":"))
+        # the fields hold JSON data already: a shallow dict, not ``asdict``'s recursive
+        # deep copy (a quarter of a fix's CPU before)
+        d = {name: getattr(self, name) for name in _RECORD_FIELDS}
+        return json.dumps(d, separators=(",", ":"))
 
     @classmethod
     def from_json(cls, text: str | bytes) -> SessionRecord:
@@ -68,11 +83,26 @@ class SessionRecord:
         return cls(**d)
 
 
+_RECORD_FIELDS = tuple(f.name for f in fields(SessionRecord))
+
+
 @dataclass(frozen=True, slots=True)
 class Idempotency:
     """A client's key for one update and a digest of what it asked (the request body)."""
 
     key: str
+    digest: str
+
+
+@dataclass(frozen=True, slots=True)
+class Claim:
+    """An update's hold on its idempotency key while it is processed: a re-send meanwhile
+    is :class:`UpdateInProgress`. Released when the update ends; a holder that dies
+    lets it expire after the store's lease."""
+
+    session_id: str
+    key: str
+    token: str
     digest: str
 
 
@@ -142,6 +172,31 @@ def replay_of(session_id: str, stored: dict[str, Any], idem: Idempotency) -> Com
             detail={"idempotency_key": idem.key, "revision": stored["revision"]},
         )
     return Committed(session_id, int(stored["revision"]), stored["reply"], replayed=True)
+
+
+def held_by_another(
+    session_id: str, idem: Idempotency, digest: str, remaining_s: float
+) -> CredlocError:
+    """The error for a key another request holds: 422 if it holds it for another body,
+    else in progress: ask again in a second (about a localization's time; the holder's
+    lease, after which a re-send does the work itself, is in the detail)."""
+    if digest != idem.digest:
+        return IdempotencyKeyReused(
+            f"idempotency key {idem.key!r} is being used for a different request to this "
+            "session; use a new key for a new update",
+            detail={"idempotency_key": idem.key},
+        )
+    retry = 1
+    return UpdateInProgress(
+        f"an update with idempotency key {idem.key!r} is still being processed for session "
+        f"{session_id!r}; re-send it in {retry} s to get its answer",
+        detail={
+            "idempotency_key": idem.key,
+            "retry_after_s": retry,
+            "lease_remaining_s": round(max(0.0, remaining_s), 3),
+        },  # fmt: skip
+        retry_after_s=retry,
+    )
 
 
 def page(

@@ -7,7 +7,9 @@ read-modify-write. ``fn`` receives the current record and returns a
 entry); if it raises, nothing is written, so a refused frame never corrupts a session.
 With an idempotency key, a key already applied within ``idempotency_window_s`` is
 answered with its stored reply and ``fn`` is not run (``replay`` asks without
-updating). ``update(id, fn)`` is ``commit`` for a ``fn`` that returns a bare record.
+updating). ``begin(id, idem)`` is for an update that is expensive before its commit (a
+frame's localization): the stored answer, or a :class:`Claim` on the key that makes a
+re-send meanwhile :class:`UpdateInProgress` (409) until ``release`` or its lease ends. ``update(id, fn)`` is ``commit`` for a ``fn`` that returns a bare record.
 
 * :class:`MemorySessionStore`: one process; a lock per session serialises updates;
   records expire ``ttl`` seconds after their last update.
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -30,13 +33,16 @@ from app.storage.redis_sessions import RedisSessionStore
 from app.storage.session_records import (
     SESSION_FORMAT_VERSION,
     Change,
+    Claim,
     Committed,
     History,
     Idempotency,
     IdempotencyKeyReused,
     SessionRecord,
     SessionStoreUnavailable,
+    UpdateInProgress,
     bump,
+    held_by_another,
     page,
     replay_of,
     stamped,
@@ -44,9 +50,9 @@ from app.storage.session_records import (
 )
 
 __all__ = [
-    "SESSION_FORMAT_VERSION", "Change", "Committed", "History", "Idempotency",
+    "SESSION_FORMAT_VERSION", "Change", "Claim", "Committed", "History", "Idempotency",
     "IdempotencyKeyReused", "MemorySessionStore", "RedisSessionStore", "SessionRecord",
-    "SessionStore", "SessionStoreUnavailable", "make_session_store",
+    "SessionStore", "SessionStoreUnavailable", "UpdateInProgress", "make_session_store",
 ]  # fmt: skip
 
 Mutator = Callable[[SessionRecord], SessionRecord]
@@ -54,6 +60,7 @@ Changer = Callable[[SessionRecord], Change]
 
 HISTORY_LENGTH = 1000  # entries kept per session (setting: sessions.history_length)
 IDEMPOTENCY_WINDOW_S = 300.0  # setting: sessions.idempotency_window_s
+CLAIM_LEASE_S = 10.0  # setting: sessions.in_progress_lease_s
 
 
 class SessionStore(Protocol):
@@ -65,6 +72,8 @@ class SessionStore(Protocol):
         self, session_id: str, fn: Changer, idem: Idempotency | None = None
     ) -> Committed: ...
     def replay(self, session_id: str, idem: Idempotency) -> Committed | None: ...
+    def begin(self, session_id: str, idem: Idempotency) -> Committed | Claim: ...
+    def release(self, claim: Claim) -> None: ...
     def history(self, session_id: str, after: int = 0, limit: int | None = None) -> History: ...
     def count(self) -> int: ...
     def records(self, limit: int) -> tuple[list[SessionRecord], bool]: ...
@@ -81,8 +90,10 @@ class MemorySessionStore:
         clock: Callable[[], float] = time.monotonic,
         history_length: int = HISTORY_LENGTH,
         idempotency_window_s: float = IDEMPOTENCY_WINDOW_S,
+        claim_lease_s: float = CLAIM_LEASE_S,
     ):
         self.ttl = ttl_seconds
+        self.claim_lease_s = claim_lease_s
         self.history_length = history_length
         self.idempotency_window_s = idempotency_window_s
         self._clock = clock
@@ -91,6 +102,7 @@ class MemorySessionStore:
         self._history: dict[str, deque[dict[str, Any]]] = {}
         # session -> key -> (expiry, stored reply)
         self._keys: dict[str, dict[str, tuple[float, dict[str, Any]]]] = {}
+        self._claims: dict[tuple[str, str], tuple[float, Claim]] = {}  # -> (expiry, claim)
         self._guard = threading.Lock()
 
     def _purge(self) -> None:
@@ -144,6 +156,26 @@ class MemorySessionStore:
                 keys.pop(idem.key, None)
                 return None
             return replay_of(session_id, hit[1], idem)
+
+    def begin(self, session_id: str, idem: Idempotency) -> Committed | Claim:
+        if (seen := self.replay(session_id, idem)) is not None:
+            return seen
+        with self._guard:
+            now = self._clock()
+            held = self._claims.get((session_id, idem.key))
+            if held is not None and held[0] > now:
+                raise held_by_another(session_id, idem, held[1].digest, held[0] - now)
+            claim = Claim(session_id, idem.key, uuid.uuid4().hex, idem.digest)
+            self._claims[(session_id, idem.key)] = (now + self.claim_lease_s, claim)
+            for k in [k for k, (exp, _) in self._claims.items() if exp <= now]:
+                del self._claims[k]
+            return claim
+
+    def release(self, claim: Claim) -> None:
+        with self._guard:
+            held = self._claims.get((claim.session_id, claim.key))
+            if held is not None and held[1] == claim:
+                del self._claims[(claim.session_id, claim.key)]
 
     def commit(self, session_id: str, fn: Changer, idem: Idempotency | None = None) -> Committed:
         self.get(session_id)
@@ -207,15 +239,17 @@ def make_session_store(
     ttl_seconds: float,
     history_length: int = HISTORY_LENGTH,
     idempotency_window_s: float = IDEMPOTENCY_WINDOW_S,
+    claim_lease_s: float = CLAIM_LEASE_S,
 ) -> MemorySessionStore | RedisSessionStore:
     """``memory`` or a ``redis://`` / ``rediss://`` / ``unix://`` URL."""
     if spec == "memory":
         return MemorySessionStore(
-            ttl_seconds, history_length=history_length, idempotency_window_s=idempotency_window_s
-        )
+            ttl_seconds, history_length=history_length,
+            idempotency_window_s=idempotency_window_s, claim_lease_s=claim_lease_s,
+        )  # fmt: skip
     if spec.startswith(("redis://", "rediss://", "unix://")):
         return RedisSessionStore(
             spec, ttl_seconds, history_length=history_length,
-            idempotency_window_s=idempotency_window_s,
+            idempotency_window_s=idempotency_window_s, claim_lease_s=claim_lease_s,
         )  # fmt: skip
     raise ValueError(f"CREDLOC_SESSION_STORE must be 'memory' or a redis:// URL, got {spec!r}")

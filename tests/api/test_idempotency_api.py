@@ -4,6 +4,7 @@ session history, through the real app; two app instances on one real Redis."""
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import pytest
@@ -192,3 +193,60 @@ def test_a_resend_after_a_cut_connection_applies_once(replicas) -> None:
     assert again.json()["revision"] == lost.json()["error"]["detail"]["revision_if_applied"] == 2
     history = b.get(f"/v1/sessions/{sid}/history").json()["entries"]
     assert [(e["revision"], e["idempotency_key"]) for e in history] == [(1, None), (2, "after-cut")]
+
+
+@pytest.mark.redis
+def test_a_frame_resent_while_it_is_localizing_is_409_in_progress_not_localized_twice(
+    sim_tiny_map: Path, redis_server, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Replica A is localizing a keyed frame (held at the start of its real localization)
+    when the client re-sends it to replica B: B answers 409 idempotency_key_in_progress
+    with Retry-After and a JSON error body, and does not localize it. The same key with
+    another body is 422. Once A has answered, the re-send to B is A's answer replayed."""
+    apps = [create_app(Settings(map_dir=sim_tiny_map, session_store=redis_server.url))
+            for _ in range(2)]  # fmt: skip
+    with TestClient(apps[0]) as a, TestClient(apps[1]) as b:
+        sid = _session(a)
+        img = _images(sim_tiny_map, 1)[0]
+        h = {"Idempotency-Key": "slow-frame"}
+
+        def post(c: TestClient, t: str = "1.0"):  # type: ignore[no-untyped-def]
+            return c.post(f"/v1/sessions/{sid}/frames", data={"timestamp": t}, headers=h,
+                          files={"image": ("f.jpg", img, "image/jpeg")})  # fmt: skip
+
+        service = apps[0].state.runtime.locate
+        started, go = threading.Event(), threading.Event()
+
+        def held(*args, **kwargs):  # type: ignore[no-untyped-def]
+            started.set()
+            assert go.wait(120)
+            return type(service).locate(service, *args, **kwargs)
+
+        monkeypatch.setattr(service, "locate", held)
+        first: dict = {}
+        worker = threading.Thread(target=lambda: first.update(r=post(a)))
+        worker.start()
+        try:
+            assert started.wait(120)
+            busy = post(b)
+            other = post(b, "2.0")
+        finally:
+            go.set()
+            worker.join(300)
+        assert busy.status_code == 409, busy.text
+        assert busy.headers["Retry-After"] == "1"
+        assert busy.headers["content-type"] == "application/json"
+        err = busy.json()["error"]
+        assert err["code"] == "idempotency_key_in_progress"
+        assert err["detail"]["idempotency_key"] == "slow-frame"
+        assert 0 < err["detail"]["lease_remaining_s"] <= 10
+        assert (
+            other.status_code == 422 and other.json()["error"]["code"] == "idempotency_key_reused"
+        )
+        assert first["r"].status_code == 200, first["r"].text
+        again = post(b)
+        assert again.status_code == 200 and again.headers["Idempotent-Replayed"] == "true"
+        assert again.json() == first["r"].json()
+        assert b.get(f"/v1/sessions/{sid}").json()["n_frames"] == 1
+        assert _metric(a, "credloc_localizations_total") == 1.0
+        assert _metric(b, "credloc_localizations_total") == 0.0  # B never localized it

@@ -221,8 +221,11 @@ def test_redis_down_gives_unavailable_and_a_restart_continues_the_session(
 @pytest.mark.redis
 def test_a_connection_broken_during_an_update_applies_it_once(redis_server) -> None:
     """The store's connection is killed (CLIENT KILL, by another client) between the
-    read and the commit: the store checks the commit did not land, retries on a new
-    connection and applies the update once."""
+    read and the commit: the update is applied once. Either the pool finds the pooled
+    connection dead when the commit takes it (redis-py checks it on checkout) and commits
+    on a new one, or the commit meets the dead connection and the store checks that it
+    did not land, reads again and applies it on a new connection (the change runs twice,
+    the update lands once)."""
     import redis
 
     s = RedisSessionStore(redis_server.url, prefix=f"t{uuid.uuid4().hex[:6]}:")
@@ -239,7 +242,7 @@ def test_a_connection_broken_during_an_update_applies_it_once(redis_server) -> N
 
     try:
         new = s.update(r.id, bump_once_killing_the_first_connection)
-        assert calls[0] == 2
+        assert calls[0] in (1, 2)
         assert (new.revision, new.n_frames) == (1, 1)
         assert s.get(r.id) == new
     finally:
@@ -248,32 +251,33 @@ def test_a_connection_broken_during_an_update_applies_it_once(redis_server) -> N
 
 
 def test_a_broken_commit_under_a_later_write_is_reported_unknown_not_reapplied(
-    redis_server,
+    redis_server, cutter
 ) -> None:
-    """The store's connection is killed during its commit while two later writes (by
-    another replica) land on the key: whether ours is under them cannot be told from
-    the key, so the store answers "unknown" (503) instead of applying the update again."""
+    """The store's commit runs but its reply is lost (the proxy cuts the connection) while
+    a later write (by another replica) lands on the key: whether ours is under it cannot
+    be told from the key, so the store answers "unknown" (503) instead of applying the
+    update again."""
     import redis
 
     from app.storage.sessions import SessionStoreUnavailable
 
-    s = RedisSessionStore(redis_server.url, prefix=f"t{uuid.uuid4().hex[:6]}:")
+    prefix = f"t{uuid.uuid4().hex[:6]}:"
+    s = RedisSessionStore(cutter.url, prefix=prefix)
     admin = redis.Redis.from_url(redis_server.url)
     r = _record()
     s.create(r)
     later = replace(r, revision=2, n_frames=7)
     calls = [0]
 
-    def bump_while_others_write(old: SessionRecord) -> SessionRecord:
+    def bump(old: SessionRecord) -> SessionRecord:
         calls[0] += 1
-        admin.set(s._key(r.id), later.to_json())
-        admin.client_kill_filter(_type="normal", skipme=True)
         return replace(old, n_frames=old.n_frames + 1)
 
     try:
+        cutter.cut_after_exec(then=lambda: admin.set(s._key(r.id), later.to_json()))
         with pytest.raises(SessionStoreUnavailable) as err:
-            s.update(r.id, bump_while_others_write)
-        assert calls[0] == 1
+            s.update(r.id, bump)
+        assert calls[0] == 1 and cutter.cuts == 1
         assert err.value.detail["outcome"] == "unknown"
         assert err.value.detail["revision_if_applied"] == 1
         assert s.get(r.id) == later  # the other replica's write, nothing re-applied on it
@@ -396,7 +400,7 @@ def cutter(redis_server):
 @pytest.mark.redis
 @pytest.mark.parametrize("where", ["after_exec", "before_exec"], ids=["landed", "not-landed"])
 def test_a_keyed_commit_whose_connection_is_cut_applies_once(redis_server, cutter, where) -> None:
-    """The connection to Redis is cut (a real TCP close by a proxy) right after the EXEC
+    """The connection to Redis is cut (a real TCP close by a proxy) right after the commit (EXEC or EVAL)
     reached Redis (it ran; the reply is lost) or just before (it never ran): the store
     asks the key's stored reply and answers the commit once, without a 503."""
     from app.storage.sessions import Idempotency
@@ -423,7 +427,7 @@ def test_a_keyed_commit_whose_connection_is_cut_applies_once(redis_server, cutte
 def test_a_cut_commit_that_cannot_be_checked_is_unknown_and_a_resend_applies_once(
     redis_server, cutter
 ) -> None:
-    """The EXEC ran, its reply was lost and Redis cannot be reached to ask: 503 with
+    """The commit ran, its reply was lost and Redis cannot be reached to ask: 503 with
     outcome unknown. The client re-sends with the same key to the other replica and gets
     the first commit's revision; nothing is applied twice."""
     from app.storage.sessions import Idempotency, SessionStoreUnavailable
@@ -448,3 +452,48 @@ def test_a_cut_commit_that_cannot_be_checked_is_unknown_and_a_resend_applies_onc
     finally:
         s.close()
         other.close()
+
+
+def test_a_claimed_key_is_in_progress_until_released_or_its_lease_ends(redis_server) -> None:
+    """``begin`` claims a key for the request processing it (a frame being localized):
+    a second ``begin`` (any replica) is UpdateInProgress, or 422 for another body; after
+    ``release`` the key can be claimed again, after the commit ``begin`` is the replay,
+    and a holder that never releases (a dead replica) holds it for the lease only."""
+    from app.storage.sessions import (
+        Claim,
+        Idempotency,
+        IdempotencyKeyReused,
+        UpdateInProgress,
+    )
+
+    prefix = f"t{uuid.uuid4().hex[:6]}:"
+    stores = [RedisSessionStore(redis_server.url, prefix=prefix, claim_lease_s=0.5)
+              for _ in range(2)]  # fmt: skip
+    memory = MemorySessionStore(claim_lease_s=0.5)
+    try:
+        for a, b in ((stores[0], stores[1]), (memory, memory)):
+            r = _record()
+            a.create(r)
+            claim = a.begin(r.id, Idempotency("k", "d"))
+            assert isinstance(claim, Claim)
+            with pytest.raises(UpdateInProgress) as busy:
+                b.begin(r.id, Idempotency("k", "d"))
+            assert busy.value.retry_after_s == 1
+            assert 0 < busy.value.detail["lease_remaining_s"] <= 0.5
+            with pytest.raises(IdempotencyKeyReused):
+                b.begin(r.id, Idempotency("k", "other body"))
+            a.release(claim)
+            again = b.begin(r.id, Idempotency("k", "d"))
+            assert isinstance(again, Claim)
+            b.commit(r.id, _bump_change(), Idempotency("k", "d"))
+            b.release(again)
+            replay = a.begin(r.id, Idempotency("k", "d"))
+            assert replay.replayed and replay.revision == 1  # type: ignore[union-attr]
+            assert isinstance(a.begin(r.id, Idempotency("dead", "d")), Claim)  # never released
+            time.sleep(0.7)
+            assert isinstance(b.begin(r.id, Idempotency("dead", "d")), Claim)
+            with pytest.raises(UnknownSession):
+                a.begin("nope", Idempotency("k", "d"))
+    finally:
+        for s in stores:
+            s.close()

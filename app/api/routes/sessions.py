@@ -18,7 +18,7 @@ from app.api.idempotency import (
     fix_idempotency,
     frame_idempotency,
 )
-from app.api.replies import HistoryOut, SessionOut, UpdateOut, error_responses
+from app.api.replies import IN_PROGRESS_409, HistoryOut, SessionOut, UpdateOut, error_responses
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
     MAX_SPEED,
@@ -198,11 +198,34 @@ def process_frame(
     idem: Idempotency | None = None,
 ) -> tuple[Committed, Any]:
     """Localize a frame and fuse it into the session (runs in a worker thread); the
-    update and the localization (None: a replay, answered without localizing)."""
+    update and the localization (None: a replay, answered without localizing).
+
+    With a key, the key is claimed first: a re-send while this one is localizing is
+    409 ``idempotency_key_in_progress`` (on any replica), not a second localization."""
+    claim = None
+    if idem is not None:
+        seen = sessions.begin(session_id, idem)
+        if isinstance(seen, Committed):
+            return seen, None
+        claim = seen
+    try:
+        return _localize_and_apply(sessions, runtime, session_id, data, timestamp, odo, idem)
+    finally:
+        if claim is not None:
+            sessions.release(claim)
+
+
+def _localize_and_apply(
+    sessions: Any,
+    runtime: Any,
+    session_id: str,
+    data: bytes,
+    timestamp: float,
+    odo: Odometry | None,
+    idem: Idempotency | None,
+) -> tuple[Committed, Any]:
     from app.services.fixes import located_to_dict
 
-    if idem is not None and (seen := sessions.replay(session_id, idem)) is not None:
-        return seen, None
     record = sessions.get(session_id)
     on_extrapolated = record.options.get("on_extrapolated") or "widen"
     located = locate_checked(runtime.locate, data, DEFAULT_LEVELS, None, None, on_extrapolated)
@@ -223,7 +246,7 @@ def process_frame(
     "/{session_id}/frames",
     response_model=UpdateOut,
     response_model_exclude_unset=True,
-    responses=error_responses(404, 409, 503),
+    responses={**error_responses(404, 503), 409: IN_PROGRESS_409},
 )
 async def post_frame(
     session_id: str,
