@@ -57,11 +57,12 @@ def pair_medians(records: ErrorRecords) -> dict[tuple[str, str], tuple[npt.NDArr
     """(query, db) -> (median ego error, fixes) of every pair with enough fixes."""
     ok = records.only_ok()
     out = {}
-    keys = np.char.add(np.char.add(ok.query_traversal, "\x00"), ok.db_traversal)
+    # "|" cannot occur in a traversal name; numpy strips a trailing "\x00" from strings
+    keys = np.char.add(np.char.add(ok.query_traversal, "|"), ok.db_traversal)
     for k in np.unique(keys):
         rows = keys == k
         if rows.sum() >= MIN_PAIR_FIXES:
-            q, m = str(k).split("\x00")
+            q, m = str(k).split("|")
             out[(q, m)] = (np.median(ok.err_ego[rows], axis=0), int(rows.sum()))
     return out
 
