@@ -11,6 +11,10 @@ the posterior's 95 % ellipse.
 
     .venv/bin/python bench/session_replay.py --map /work/data/demo
         [--queries q_sunny,q_night] [--n 200] [--from 51] [--filters spf,gsf] [--json OUT]
+        [--tracks DIR]
+
+``--tracks`` writes each session's per-frame arrays (posterior mean, fix, truth,
+inside the 95 % ellipse, support flag) to DIR/<query>_<filter>.npz for diagnosis.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ def replay(url: str, bundle: Any, query: str, kind: str, n: int) -> dict[str, np
         mean = np.full((n, 2), np.nan)
         fix = np.full((n, 2), np.nan)
         inside95 = np.zeros(n, bool)
+        extrapolated = np.zeros(n, bool)
         for i in range(n):
             image = bundle.image_path(query, i).read_bytes()
             r = c.post(f"/v1/sessions/{sid}/frames", files={"image": ("f.jpg", image, "image/jpeg")},
@@ -56,12 +61,14 @@ def replay(url: str, bundle: Any, query: str, kind: str, n: int) -> dict[str, np
                 cov = np.asarray(post["position_covariance"])
                 d = np.array([table.x[i], table.y[i]]) - mean[i]
                 inside95[i] = float(d @ np.linalg.solve(cov, d)) <= -2.0 * np.log(0.05)
+            extrapolated[i] = (body.get("support") or {}).get("status") == "extrapolated"
             f = body.get("fix") or {}
             if f.get("status") == "ok" and f.get("position") is not None:
                 fix[i] = [f["position"]["x"], f["position"]["y"]]
         c.delete(f"/v1/sessions/{sid}")
     truth = np.column_stack([table.x[:n], table.y[:n]])
-    return {"mean": mean, "fix": fix, "truth": truth, "inside95": inside95}
+    return {"mean": mean, "fix": fix, "truth": truth, "inside95": inside95,
+            "extrapolated": extrapolated}  # fmt: skip
 
 
 def scored(track: dict[str, np.ndarray], start: int) -> dict[str, Any]:
@@ -88,6 +95,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--from", dest="start", type=int, default=51)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--tracks", type=Path, help="directory for per-frame .npz tracks")
     args = ap.parse_args()
     bundle = open_bundle(args.map)
     port = free_port()
@@ -100,7 +108,11 @@ def main() -> None:
         wait_ready(url)
         for q in args.queries.split(","):
             for kind in args.filters.split(","):
-                results[f"{q}|{kind}"] = scored(replay(url, bundle, q, kind, args.n), args.start)
+                track = replay(url, bundle, q, kind, args.n)
+                results[f"{q}|{kind}"] = scored(track, args.start)
+                if args.tracks:
+                    args.tracks.mkdir(parents=True, exist_ok=True)
+                    np.savez(args.tracks / f"{q}_{kind}.npz", **track)
                 print(f"done {q} {kind}", flush=True)
     finally:
         proc.terminate()

@@ -186,10 +186,14 @@ def run_filter(
     gsf: bool,
     method: str,
     hdr_samples: int = 5000,
+    centre_mixture: bool = False,
 ) -> FilterRun:
-    """Feed a query run's fixes in time order; score the posterior after each frame."""
+    """Feed a query run's fixes in time order; score the posterior after each frame.
+    ``centre_mixture``: the GSF's product update (``GsfConfig.centre_mixture``)."""
     flt: SigmaPointFilter | GaussianSumFilter = (
-        GaussianSumFilter(GsfConfig(spf=config)) if gsf else SigmaPointFilter(config)
+        GaussianSumFilter(GsfConfig(spf=config, centre_mixture=centre_mixture))
+        if gsf
+        else SigmaPointFilter(config)
     )
     n = len(run.status)
     mean = np.full((n, 2), np.nan)
@@ -448,7 +452,8 @@ def evaluate_filters(
         if corrupt is None:  # each fix's support flag from the same pair runs
             support = frame_support(ev.ws, run, ev.models, q, ev.database, list(est))
         spf_cfg = filter_settings(run, paper, reject_outliers, restart_after)
-        runs = [run_filter(run, noise, spf_cfg, gsf, name)
+        centre = not paper and PRODUCT_DEFAULTS[motion_preset_name(run)].centre_mixture
+        runs = [run_filter(run, noise, spf_cfg, gsf, name, centre_mixture=centre)
                 for noise, gsf, name in ev.specs(q, run, est, spf_cfg, support=support)]  # fmt: skip
         block = block_length(run.timestamp, BOOTSTRAP_BLOCK_S)
         report[q] = {r.method: r.summary(run.true_xy, block) for r in runs}
@@ -489,7 +494,8 @@ def _across_drives(report: dict[str, Any], tracks: dict[str, Any], bundle: Any,
 def _settings_of(cfg: SpfConfig, preset: str) -> dict[str, Any]:
     return {"mode": "product", "preset": preset, "gate_level": cfg.gate_level,
             "reject_outliers": cfg.reject_outliers, "restart_after": cfg.restart_after,
-            "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale}  # fmt: skip
+            "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale,
+            "gsf_centre_mixture": PRODUCT_DEFAULTS[preset].centre_mixture}  # fmt: skip
 
 
 def _measurement_stats(run: QueryRun, scored: npt.NDArray[np.bool_]) -> dict[str, Any]:

@@ -20,6 +20,7 @@ import numpy as np
 from app.domain.errors import InvalidInput, SessionConflict
 from app.domain.filters import (
     FILTER_PRESETS,
+    PRODUCT_DEFAULTS,
     GaussianSumFilter,
     GsfBelief,
     GsfConfig,
@@ -84,7 +85,9 @@ def build_config(
         return spf
     if kind == "gsf":
         return GsfConfig(
-            spf=spf, max_components=int(options.get("gsf_components", defaults.gsf_components))
+            spf=spf,
+            max_components=int(options.get("gsf_components", defaults.gsf_components)),
+            centre_mixture=PRODUCT_DEFAULTS[preset].centre_mixture,
         )
     raise InvalidInput(f"filter must be 'spf' or 'gsf', got {kind!r}")
 

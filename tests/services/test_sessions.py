@@ -105,6 +105,8 @@ def test_sessions_default_to_the_presets_product_settings(preset: str) -> None:
     cfg = build_config("gsf", {"preset": preset, "restart_after": 4}, svc)
     assert cfg.spf.reject_outliers is (not d.reject_outliers)  # type: ignore[union-attr]
     assert cfg.spf.restart_after == 4  # type: ignore[union-attr]
+    # a GSF session centres its error mixture where the preset's default says so
+    assert cfg.centre_mixture is d.centre_mixture  # type: ignore[union-attr]
 
 
 def _persistent(t: float, x: float, y: float = 0.0) -> Measurement:

@@ -100,12 +100,21 @@ class GsfConfig:
     weight to the narrowest measurement component within a few frames, whichever mode
     is right (docs/filters.md). rho = 0 leaves the update exact; the mixands' Kalman
     updates are never tempered.
+
+    ``centre_mixture`` (the product's; off in the paper's filter and in sessions stored
+    before it): the error mixture's component means are offsets between the map's
+    traversals (lanes, alignment), which persist along a drive and need not be those
+    of a new vehicle; they are carried as persistent error (their second moment about
+    zero, ``centred_error``) and the update uses the components centred at zero, which
+    then differ only in width (narrow, broad, wrong place). The Gaussian model's R is
+    the same second moment about zero.
     """
 
     spf: SpfConfig = field(default_factory=SpfConfig)
     max_components: int = 2
     prune_threshold: float = 1e-4
     temper_weights: bool = True
+    centre_mixture: bool = False
 
     def __post_init__(self) -> None:
         if int(self.max_components) != self.max_components or self.max_components < 1:
@@ -193,12 +202,16 @@ class ProductDefaults:
     restart_after: int
     gate_level: float = 0.99
     noise_scale: float = 1.0  # the preset's process-noise stds times this
+    centre_mixture: bool = False  # a GSF session's GsfConfig.centre_mixture
 
 
 PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
-    "car": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER),
+    # centre_mixture: chosen on the simulated paper crop's query traversals
+    # (docs/filters.md, "Centred mixtures")
+    "car": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER, centre_mixture=True),
     # Gardens Point, each traversal held out, chosen on the other two (docs/filters.md,
-    # "Product defaults"): every fold chose noise x4 and no gate for Gaussian+SPF
+    # "Product defaults"): every fold chose noise x4 and no gate for Gaussian+SPF; one
+    # of three chose the centred mixture for GMM+GSF
     "pedestrian": ProductDefaults(
         reject_outliers=False, restart_after=RESTART_AFTER, noise_scale=4.0
     ),

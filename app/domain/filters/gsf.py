@@ -53,7 +53,7 @@ class GaussianSumFilter:
         """One mixand per error component (position z - mu_l, cov Sigma_l), then reduced;
         heading and ``start`` as in ``SigmaPointFilter.initialize``."""
         heading = start_heading(measurement, heading)
-        mix = error_mixture_of(measurement.white())
+        mix, bias = self._error_of(measurement)
         moments = [
             self.spf.initial_moments(
                 measurement.position - mix.means[i], mix.covs[i], heading, start
@@ -63,8 +63,7 @@ class GaussianSumFilter:
         means = np.stack([x for x, _ in moments])
         covs = np.stack([P for _, P in moments])
         w, x, P = self._condense(mix.weights, means, covs)
-        return GsfBelief(GaussianMixture(w, x, P), measurement.timestamp,
-                         measurement.persistent_cov())  # fmt: skip
+        return GsfBelief(GaussianMixture(w, x, P), measurement.timestamp, bias)
 
     def predict(self, belief: GsfBelief, timestamp: float) -> GsfBelief:
         """Every mixand predicted to ``timestamp``; the weights are unchanged."""
@@ -82,11 +81,17 @@ class GaussianSumFilter:
     def update(self, belief: GsfBelief, measurement: Measurement) -> Update:
         """Predict to the fix's time, then the (mixand x error component) update."""
         prior = self.predict(belief, measurement.timestamp)
-        mix = error_mixture_of(measurement.white())
+        mix, bias = self._error_of(measurement)
         zs = measurement.position[None, :] - mix.means
         return self._update_bank(prior, zs, mix.covs, mix.weights, position_of,
-                                 measurement.source, measurement.persistent_cov(),
-                                 measurement)  # fmt: skip
+                                 measurement.source, bias, measurement)  # fmt: skip
+
+    def _error_of(self, measurement: Measurement) -> tuple[GaussianMixture, FloatArray | None]:
+        """The fix's white error mixture and the persistent covariance carried beside
+        the state: centred (``GsfConfig.centre_mixture``) or as the paper's GSF."""
+        if self.config.centre_mixture and measurement.error_mixture is not None:
+            return centred_error(measurement)
+        return error_mixture_of(measurement.white()), measurement.persistent_cov()
 
     def update_odometry(self, belief: GsfBelief, odometry: Odometry) -> Update:
         """Predict to the reading's time, then correct every mixand with speed / yaw rate."""
@@ -179,6 +184,30 @@ def error_mixture_of(measurement: Measurement) -> GaussianMixture:
     e = measurement.error
     return GaussianMixture(np.array([1.0 - eps, eps]), np.stack([e.mean, np.zeros(2)]),
                            np.stack([e.cov, R_wp]))  # fmt: skip
+
+
+def centred_error(measurement: Measurement) -> tuple[GaussianMixture, FloatArray | None]:
+    """A fix's error mixture centred at zero, and its persistent part.
+
+    With components ``gamma_l N(mu_l, Sigma_l)``, persistent share rho and error
+    covariance C (the error model's second moment about zero; for the GMM,
+    ``M + sum gamma_l Sigma_l`` over its core): the white mixture is
+    ``sum gamma_l N(0, (1 - rho) Sigma_l)`` and the persistent covariance
+    ``M + rho (C - M)`` with ``M = sum gamma_l mu_l mu_l^T``, the means' second moment
+    about zero. A fix's total (white + persistent) second moment stays C; what moves
+    is that the means' spread is one offset for the whole drive, not a choice the
+    filter makes afresh at every fix.
+    """
+    mix = measurement.error_mixture
+    assert mix is not None
+    rho = measurement.persistent_fraction
+    M = np.einsum("l,li,lj->ij", mix.weights, mix.means, mix.means)
+    white = GaussianMixture(mix.weights, np.zeros_like(mix.means), (1.0 - rho) * mix.covs)
+    bias = M + rho * (measurement.error.cov - M)
+    bias = 0.5 * (bias + bias.T)
+    if not np.any(bias):
+        return white, None
+    return white, bias
 
 
 def _log_sum_exp(a: FloatArray) -> float:
