@@ -55,9 +55,10 @@ def main() -> None:
         root, query = spec.rsplit(":", 1)
         by_bundle.setdefault(root, []).append(query)
     folds: dict[str, Any] = {}
-    for root, queries in by_bundle.items():
-        for q in queries:  # each query held out of the database on its own
-            folds[q] = fold(FilterEvaluation.open(Path(root), [q]), q)
+    for root, queries in by_bundle.items():  # the bundle's queries all held out of its database
+        ev = FilterEvaluation.open(Path(root), queries)
+        for q in queries:
+            folds[q] = fold(ev, q)
 
     def score(centre: bool, held: str) -> float:
         return float(np.mean([f[str(centre)]["d_err_m"] / f["fixes_m"]

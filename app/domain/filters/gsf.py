@@ -204,10 +204,12 @@ def centred_error(measurement: Measurement) -> tuple[GaussianMixture, FloatArray
     M = np.einsum("l,li,lj->ij", mix.weights, mix.means, mix.means)
     white = GaussianMixture(mix.weights, np.zeros_like(mix.means), (1.0 - rho) * mix.covs)
     bias = M + rho * (measurement.error.cov - M)
-    bias = 0.5 * (bias + bias.T)
     if not np.any(bias):
         return white, None
-    return white, bias
+    # M is rank one when the means lie on a line: keep it PSD through round-off
+    vals, vecs = np.linalg.eigh(0.5 * (bias + bias.T))
+    bias = (vecs * np.maximum(vals, 1e-12)) @ vecs.T
+    return white, 0.5 * (bias + bias.T)
 
 
 def _log_sum_exp(a: FloatArray) -> float:

@@ -9,12 +9,15 @@ differ only in width and their means' spread is carried beside the state.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from app.domain.filters.config import GsfConfig, SpfConfig
 from app.domain.filters.credibility import belief_position, credible_level
 from app.domain.filters.gsf import GaussianSumFilter, centred_error
+from app.domain.filters.state import GsfBelief
 from app.domain.types import Gaussian, GaussianMixture, Measurement, rotation
 
 from ._sim import initial_truth, random_spd, sample_psd, step_truth
@@ -54,7 +57,12 @@ def test_centring_keeps_the_fix_second_moment_and_zero_means(rng) -> None:
         np.testing.assert_allclose(white.covs, (1.0 - rho) * m.error_mixture.covs, rtol=1e-12)
         # white second moment + persistent part = the model's second moment about zero
         np.testing.assert_allclose(second_moment(white) + bias, m.error.cov, rtol=1e-10)
-        assert np.all(np.linalg.eigvalsh(bias) > -1e-12)
+        assert np.all(np.linalg.eigvalsh(bias) > 0.0)
+        # the lane means lie on a line, so at rho = 0 the carried part is rank one: a
+        # belief carrying it still passes the stored state's PSD check
+        gsf = GaussianSumFilter(GsfConfig(centre_mixture=True))
+        b = gsf.initialize(m, 0.7)
+        assert GsfBelief.from_dict(json.loads(json.dumps(b.to_dict()))).to_dict() == b.to_dict()
 
 
 def test_a_mixture_without_offsets_is_centred_as_it_was(rng) -> None:
