@@ -23,7 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from app.evaluation.filters import FilterEvaluation, filter_settings, motion_preset_name, run_filter
+from app.evaluation.filters import (
+    FilterEvaluation,
+    filter_settings,
+    frame_support,
+    motion_preset_name,
+    run_filter,
+)
 
 CHOICES = (False, True)  # centre_mixture
 
@@ -33,7 +39,9 @@ def fold(ev: FilterEvaluation, query: str) -> dict[str, Any]:
     run, est = ev.query(query)
     ok = run.ok
     cfg = filter_settings(run, False, None, None)
-    [(noise, gsf, name)] = ev.specs(query, run, est, cfg, ("gmm+gsf",))
+    # each fix's support flag, as evaluate_filters gives it (extrapolated fixes widened)
+    support = frame_support(ev.ws, run, ev.models, query, ev.database, list(est))
+    [(noise, gsf, name)] = ev.specs(query, run, est, cfg, ("gmm+gsf",), support=support)
     out: dict[str, Any] = {
         "fixes_m": float(np.mean(np.linalg.norm(run.fix_xy[ok] - run.true_xy[ok], axis=1))),
         "preset": motion_preset_name(run),

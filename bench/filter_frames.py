@@ -21,7 +21,12 @@ import numpy as np
 from app.domain.filters import PRODUCT_DEFAULTS, GaussianSumFilter, GsfConfig, SigmaPointFilter
 from app.domain.filters.credibility import belief_position
 from app.domain.types import Gaussian, Measurement
-from app.evaluation.filters import FilterEvaluation, filter_settings, motion_preset_name
+from app.evaluation.filters import (
+    FilterEvaluation,
+    filter_settings,
+    frame_support,
+    motion_preset_name,
+)
 
 METHODS = ("gaussian+spf", "gmm+gsf")
 
@@ -43,7 +48,8 @@ def main() -> None:
         cfg = filter_settings(run, args.paper, None, None)
         centre = not args.paper and PRODUCT_DEFAULTS[motion_preset_name(run)].centre_mixture
         fix_err = np.linalg.norm(run.fix_xy - run.true_xy, axis=1)
-        for noise, gsf, name in ev.specs(q, run, est, cfg, METHODS):
+        support = frame_support(ev.ws, run, ev.models, q, ev.database, list(est))
+        for noise, gsf, name in ev.specs(q, run, est, cfg, METHODS, support=support):
             flt = (GaussianSumFilter(GsfConfig(spf=cfg, centre_mixture=centre)) if gsf
                    else SigmaPointFilter(cfg))  # fmt: skip
             err = np.full(len(run.ok), np.nan)

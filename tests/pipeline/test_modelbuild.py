@@ -121,7 +121,8 @@ def _product(preset: str) -> dict[str, object]:
     c = product_config(preset)
     return {"gate_level": c.gate_level, "reject_outliers": c.reject_outliers,
             "restart_after": c.restart_after,
-            "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale}  # fmt: skip
+            "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale,
+            "gsf_centre_mixture": PRODUCT_DEFAULTS[preset].centre_mixture}  # fmt: skip
 
 
 def test_evaluate_filters_paper_mode_fuses_every_fix(tiny: Path) -> None:
