@@ -51,7 +51,10 @@ def test_a_persistent_offset_is_credible_only_when_carried(rng, kind: str) -> No
     # (SPF, seeds 0-5 at 300 tracks, mean +- sd: told 0.95-coverage 0.946 +- 0.013, so
     # 0.90 is 3.5 under and 0.995 3.8 over; 0.68-coverage 0.706 +- 0.010, 0.60 / 0.79
     # far off; naive 0.818 +- 0.019, another machine measured 0.79-0.81 at seed 0; with
-    # 600 naive tracks its sd is ~0.014, so 0.88 is 4.5 over it).
+    # 600 naive tracks its sd is ~0.014, so 0.88 is 4.5 over it). The GSF here is fed
+    # one-component mixtures, so it is the SPF (test_gsf.py: one-component GSF equals
+    # the SPF to 1e-8) up to its region's Monte Carlo threshold (2000 draws: a level's
+    # error ~0.005, under half an sd of these statistics): the same margins hold.
     assert 0.90 < np.mean(told <= 0.95) < 0.995
     assert 0.60 < np.mean(told <= 0.68) < 0.79
     # averaging the offset away is overconfident
