@@ -206,8 +206,10 @@ class ProductDefaults:
 
 
 PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
-    # centre_mixture: chosen on the simulated paper crop's query traversals
-    # (docs/filters.md, "Centred mixtures")
+    # centre_mixture: the GMM's component means are lane offsets between the map's own
+    # traversals (the demo map: 3.3-4.7 m), which a new vehicle need not have; the
+    # paper crop's folds do not separate the two (<= 0.014 m; docs/filters.md,
+    # "Centred mixtures: which presets")
     "car": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER, centre_mixture=True),
     # Gardens Point, each traversal held out, chosen on the other two (docs/filters.md,
     # "Product defaults"): every fold chose noise x4 and no gate for Gaussian+SPF; one
