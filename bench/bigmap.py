@@ -59,8 +59,9 @@ from app.storage.globals import (  # noqa: E402
 )
 from app.storage.model_versions import ErrorModelStore  # noqa: E402
 from app.storage.tables import OPTIONAL_COLUMNS, TraversalTable  # noqa: E402
-from bench.api import free_port, wait_ready  # noqa: E402
+from bench.api import wait_ready  # noqa: E402
 from bench.localize import query_bytes  # noqa: E402
+from tests.loopback import free_port  # noqa: E402
 
 TILE_SHIFT_M = 2000.0
 CHUNK = 512

@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from tests.api.console.conftest import CHROMIUM, CHROMIUM_ARGS, wait_until  # noqa: E402
-from tests.conftest import free_port, wait_for_port  # noqa: E402
+from tests.loopback import free_port, wait_for_port  # noqa: E402
 
 UI = REPO / "app" / "api" / "ui"
 TOKEN = "screenshots"

@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +21,9 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.loopback import free_port, wait_for_port  # noqa: E402
 
 NGINX_CONF = """
 {user}
@@ -63,24 +65,6 @@ http {{
     }}
 }}
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_port(port: int, timeout: float, proc: subprocess.Popen | None = None) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"process exited with {proc.returncode} before listening")
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listening on {port} after {timeout} s")
 
 
 class Cluster:
@@ -146,7 +130,7 @@ class Cluster:
              "--protected-mode", "no"],
             stdout=(self.workdir / "redis.log").open("ab"), stderr=subprocess.STDOUT,
         )  # fmt: skip
-        wait_port(self.redis_port, 30, self.redis)
+        wait_for_port(self.redis_port, 30, self.redis)
         self._wait_redis_loaded()
 
     def _wait_redis_loaded(self) -> None:
@@ -186,7 +170,7 @@ class Cluster:
 
     def wait_ready(self, k: int, timeout: float = 900) -> None:
         proc = self.replicas[k]
-        wait_port(self.replica_ports[k], timeout, proc)
+        wait_for_port(self.replica_ports[k], timeout, proc)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
@@ -222,4 +206,4 @@ class Cluster:
              "-g", "daemon off;"],
             stdout=(self.workdir / "nginx.log").open("ab"), stderr=subprocess.STDOUT,
         )  # fmt: skip
-        wait_port(self.port, 30, self.nginx)
+        wait_for_port(self.port, 30, self.nginx)

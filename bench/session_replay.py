@@ -30,7 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.storage.bundle import open_bundle  # noqa: E402
-from bench.api import free_port, wait_ready  # noqa: E402
+from bench.api import wait_ready  # noqa: E402
+from tests.loopback import free_port  # noqa: E402
 
 
 def replay(url: str, bundle: Any, query: str, kind: str, n: int) -> dict[str, np.ndarray]:

@@ -11,7 +11,9 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import iter_route_contexts
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from app.config import REPO_ROOT
 from app.domain import errors as de
@@ -90,6 +92,26 @@ def _status_for(exc: Exception) -> int:
     return 500
 
 
+def _method_not_allowed(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    """405 with ``Allow`` naming every method the path takes. Starlette's names only the
+    first route whose path matched (``PUT /v1/sessions`` said POST, not GET and POST:
+    the list and the create are two routes)."""
+    allowed: set[str] = set()
+    # FastAPI nests included routers: their routes flattened, as the OpenAPI schema has them
+    for route in iter_route_contexts(request.app.routes):
+        match, _ = route.matches(request.scope)
+        if match == Match.PARTIAL:  # the path matched, the method did not
+            allowed |= set(getattr(route, "methods", None) or ())
+    if not allowed:  # no route's path matched: a mount (the console's static files)
+        given = (exc.headers or {}).get("Allow", "GET, HEAD")
+        allowed = {m.strip() for m in given.split(",") if m.strip()}
+    methods = sorted(allowed)
+    body = error_body("method_not_allowed",
+                      f"{request.method} is not a method of {request.url.path}; it takes "
+                      f"{', '.join(methods)}", {"allowed": methods})  # fmt: skip
+    return JSONResponse(body, 405, {"Allow": ", ".join(methods)})
+
+
 def install_error_handlers(app: FastAPI) -> None:
     redact_paths_under(app.state.settings.map_dir, "<map>")
     redact_paths_under(REPO_ROOT, "<install>")
@@ -143,9 +165,10 @@ def install_error_handlers(app: FastAPI) -> None:
         )
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        # keep the exception's headers: a 405 says which methods the path takes (Allow)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 405:
+            return _method_not_allowed(request, exc)
+        code = {404: "not_found"}.get(exc.status_code, "http_error")
         return JSONResponse(error_body(code, str(exc.detail)), exc.status_code, exc.headers)
 
     @app.exception_handler(Exception)

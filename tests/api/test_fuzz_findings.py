@@ -58,11 +58,20 @@ def test_a_fix_with_numbers_as_strings_is_refused(client: TestClient, fix: dict)
     assert ok.status_code == 200, ok.text
 
 
-def test_a_wrong_method_is_405_with_allow(client: TestClient) -> None:
-    """A 405 lost starlette's Allow header in our JSON error handler."""
-    r = client.put("/v1/sessions")
+@pytest.mark.parametrize(
+    ("method", "path", "allowed"),
+    [("PUT", "/v1/sessions", {"GET", "POST"}), ("PATCH", "/v1/sessions/abc", {"GET", "DELETE"}),
+     ("PUT", "/v1/sessions/abc/fixes", {"POST"}), ("POST", "/healthz", {"GET"})],
+)  # fmt: skip
+def test_a_wrong_method_is_405_with_allow(
+    client: TestClient, method: str, path: str, allowed: set[str]
+) -> None:
+    """A 405 lost starlette's Allow header in our JSON error handler; then it named only
+    the first route whose path matched (PUT /v1/sessions: POST, though GET lists them)."""
+    r = client.request(method, path)
     assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
-    assert set(r.headers["allow"].replace(" ", "").split(",")) == {"POST"}
+    assert set(r.headers["allow"].replace(" ", "").split(",")) == allowed
+    assert set(r.json()["error"]["detail"]["allowed"]) == allowed
 
 
 def _parse_sse(text: str) -> list[dict[str, str]]:
@@ -99,12 +108,26 @@ def test_the_event_stream_schema_describes_each_event(client: TestClient) -> Non
     )
 
 
-def test_the_session_list_refuses_unknown_query_parameters(client: TestClient) -> None:
+@pytest.mark.parametrize(
+    ("path", "query", "unknown"),
+    [("/v1/sessions", "?=false", [""]), ("/v1/sessions", "?limt=5", ["limt"]),
+     ("/v1/sessions", "?limit=5&x=1", ["x"]),
+     ("/v1/sessions/{sid}/history", "?after_revison=1", ["after_revison"])],
+    ids=["empty-name", "typo", "extra", "other-route"],
+)  # fmt: skip
+def test_an_unknown_query_parameter_is_refused(
+    client: TestClient, path: str, query: str, unknown: list[str]
+) -> None:
     """ST201: ``GET /v1/sessions?=false`` was answered 200 (FastAPI ignores query
-    parameters it does not declare) although the schema allows only ``limit``."""
+    parameters it does not declare) although the schema allows only ``limit``: a typo
+    would run with the default. One app-wide check (``api/query_params.py``) refuses
+    them on every route that takes query parameters, with the parameter errors' code."""
     auth = {"Authorization": "Bearer t"}
-    for query in ("?=false", "?limt=5", "?limit=5&x=1"):
-        r = client.get("/v1/sessions" + query, headers=auth)
-        assert r.status_code == 422, (query, r.text)
-        assert r.json()["error"]["code"] == "invalid_parameters"
-    assert client.get("/v1/sessions?limit=5", headers=auth).status_code == 200
+    sid = client.post("/v1/sessions", json={"vehicle_id": "q"}).json()["id"]
+    r = client.get(path.format(sid=sid) + query, headers=auth)
+    assert r.status_code == 422, (query, r.text)
+    err = r.json()["error"]
+    assert err["code"] == "invalid_parameters"
+    assert [d["loc"] for d in err["detail"]] == [["query", u] for u in unknown]
+    ok = "?limit=5" if path == "/v1/sessions" else "?after_revision=0"
+    assert client.get(path.format(sid=sid) + ok, headers=auth).status_code == 200

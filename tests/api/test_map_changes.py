@@ -25,7 +25,8 @@ import httpx
 import pytest
 
 from app.storage.model_versions import ErrorModelStore
-from tests.conftest import RedisServer, free_port, wait_for_port
+from tests.conftest import RedisServer
+from tests.loopback import free_port, wait_for_port
 
 pytestmark = pytest.mark.slow
 

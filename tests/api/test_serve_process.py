@@ -11,7 +11,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import free_port, wait_for_port
+from tests.loopback import free_port, wait_for_port
 
 
 @pytest.mark.realdata

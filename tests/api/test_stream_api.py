@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 
 from app.config import SessionSettings, Settings
 from app.main import create_app
-from tests.conftest import free_port, wait_for_port
+from tests.loopback import free_port, wait_for_port
 
 
 def _frames(map_dir: Path, traversal: str, n: int) -> list[tuple[float, bytes]]:

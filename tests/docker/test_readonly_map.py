@@ -19,7 +19,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import free_port, wait_for_port
+from tests.loopback import free_port, wait_for_port
 
 REPO = Path(__file__).resolve().parents[2]
 WRITABLE = ("error_models", "records")

@@ -26,7 +26,7 @@ from app.pipeline.modelbuild import Workspace
 from app.pipeline.pairs import plan_pairs, row_chunks
 from app.storage.bundle import open_bundle
 from app.storage.model_versions import ErrorModelStore
-from tests.conftest import free_port, wait_for_port
+from tests.loopback import free_port, wait_for_port
 
 pytestmark = pytest.mark.slow
 

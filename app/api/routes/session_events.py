@@ -16,7 +16,6 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.auth import AdminDep
 from app.api.deps import SessionsDep
-from app.api.errors import ApiError
 from app.api.replies import SessionEvent, SessionsOut, error_responses
 from app.domain.errors import CredlocError
 from app.storage.session_feed import GAP
@@ -84,8 +83,6 @@ async def list_sessions(
     limit: Annotated[int, Query(ge=1, le=10_000, description="at most this many")] = 1000,
 ) -> SessionsOut:
     """The live sessions, most recently updated first (admin token)."""
-    if unknown := sorted(set(request.query_params) - {"limit"}):  # a typo is not a default
-        raise ApiError(422, "invalid_parameters", "unknown query parameters", unknown)
     records, more = await run_in_threadpool(sessions.records, limit)
     rows = [{k: getattr(r, k) for k in ("id", "vehicle_id", "filter", "created_at", "updated_at",
              "revision", "n_frames", "last_timestamp")} for r in records]  # fmt: skip

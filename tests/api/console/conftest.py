@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from tests.api.console.report import FIGURES
-from tests.conftest import free_port, wait_for_port
+from tests.loopback import free_port, wait_for_port
 
 TOKEN = "console-test-token"
 
