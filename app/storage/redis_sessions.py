@@ -339,7 +339,7 @@ class RedisSessionStore:
         """After a commit whose reply was lost: the update as committed (the key holds
         our record, or the idempotency key's reply is stored: ours, or a replica's that
         applied the same key), "not_landed" (a revision at most ours that is not ours:
-        the one we read, or a competing write that WATCH made ours lose to; or the key
+        the one we read, or a competing write that made our script refuse; or the key
         is gone) or "unknown" (Redis cannot be asked, or a later write may sit on top)."""
         try:
             raw = self.client.get(key)

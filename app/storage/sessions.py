@@ -14,9 +14,9 @@ re-send meanwhile :class:`UpdateInProgress` (409) until ``release`` or its lease
 * :class:`MemorySessionStore`: one process; a lock per session serialises updates;
   records expire ``ttl`` seconds after their last update.
 * :class:`~app.storage.redis_sessions.RedisSessionStore`: shared by replicas; optimistic
-  check-and-set (``WATCH`` / ``MULTI``) so two replicas updating one session never lose
-  an update, and the record, its history entry and the key's reply are written in one
-  transaction.
+  check-and-set (a Lua script writes only if the record is still the one read) so two
+  replicas updating one session never lose an update, and the record, its history entry
+  and the key's reply are written at once.
 """
 
 from __future__ import annotations

@@ -202,7 +202,8 @@ def test_a_frame_resent_while_it_is_localizing_is_409_in_progress_not_localized_
     """Replica A is localizing a keyed frame (held at the start of its real localization)
     when the client re-sends it to replica B: B answers 409 idempotency_key_in_progress
     with Retry-After and a JSON error body, and does not localize it. The same key with
-    another body is 422. Once A has answered, the re-send to B is A's answer replayed."""
+    another body is 422; over the WebSocket the re-send is an error message with that
+    code. Once A has answered, the re-send to B is A's answer replayed."""
     apps = [create_app(Settings(map_dir=sim_tiny_map, session_store=redis_server.url))
             for _ in range(2)]  # fmt: skip
     with TestClient(apps[0]) as a, TestClient(apps[1]) as b:
@@ -230,6 +231,10 @@ def test_a_frame_resent_while_it_is_localizing_is_409_in_progress_not_localized_
             assert started.wait(120)
             busy = post(b)
             other = post(b, "2.0")
+            with b.websocket_connect(f"/v1/sessions/{sid}/stream") as ws:
+                ws.send_text(json.dumps({"timestamp": 1.0, "idempotency_key": "slow-frame"}))
+                ws.send_bytes(img)
+                streamed = ws.receive_json()
         finally:
             go.set()
             worker.join(300)
@@ -243,6 +248,8 @@ def test_a_frame_resent_while_it_is_localizing_is_409_in_progress_not_localized_
         assert (
             other.status_code == 422 and other.json()["error"]["code"] == "idempotency_key_reused"
         )
+        assert streamed["type"] == "error"  # the same answer over the WebSocket
+        assert streamed["error"]["code"] == "idempotency_key_in_progress"
         assert first["r"].status_code == 200, first["r"].text
         again = post(b)
         assert again.status_code == 200 and again.headers["Idempotent-Replayed"] == "true"
