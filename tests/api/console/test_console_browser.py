@@ -69,7 +69,8 @@ class Watch:
 
 @pytest.fixture(scope="module")
 def doc(server: Server) -> dict:
-    return httpx.get(f"{server.base}/openapi.json").json()
+    # generous: a loaded machine takes seconds to build the schema (httpx waits 5 s)
+    return httpx.get(f"{server.base}/openapi.json", timeout=120).json()
 
 
 @pytest.fixture
