@@ -2,9 +2,9 @@
 
 Held-out query traversals are localized against the remaining database traversals
 (the winner of their cached pair runs, ``crossval.winner_run``; a corrupted run through
-``crossval.query_run``) and run in time order through four filters; a clean run's
-fixes carry their support flag and the model methods take extrapolated fixes widened,
-as the service serves them:
+``crossval.query_run``) and run in time order through four filters; in the product
+mode a clean run's fixes carry their support flag and the model methods take
+extrapolated fixes widened, as the service serves them (the paper's mode has no flag):
 
 1. ``baseline+spf``: SPF with one constant covariance per condition, tuned on
    validation data (leave-one-out runs inside the database: the scale of the
@@ -450,7 +450,7 @@ def evaluate_filters(
     for q in queries:
         run, est = ev.query(q, _corruption(ev.bundle, q, corrupt, seed))
         support: dict[int, Support] = {}
-        if corrupt is None:  # each fix's support flag from the same pair runs
+        if corrupt is None and not paper:  # each fix's support flag from its pair runs
             support = frame_support(ev.ws, run, ev.models, q, ev.database, list(est))
         spf_cfg = filter_settings(run, paper, reject_outliers, restart_after)
         centre = not paper and PRODUCT_DEFAULTS[motion_preset_name(run)].centre_mixture
@@ -459,10 +459,10 @@ def evaluate_filters(
         block = block_length(run.timestamp, BOOTSTRAP_BLOCK_S)
         report[q] = {r.method: r.summary(run.true_xy, block) for r in runs}
         report[q]["measurement"] = _measurement_stats(run, runs[0].started)
-        report[q]["measurement"]["extrapolated_fraction"] = (
-            float(np.mean([v.extrapolated for v in support.values()])) if support else None
-        )
-        if not paper:
+        if not paper:  # the paper's output keeps its Table II keys, bit for bit
+            report[q]["measurement"]["extrapolated_fraction"] = (
+                float(np.mean([v.extrapolated for v in support.values()])) if support else None
+            )
             report[q]["settings"] = _settings_of(spf_cfg, motion_preset_name(run))
         tracks[q] = (run, runs)
     if out_dir is not None:

@@ -132,6 +132,7 @@ def test_evaluate_filters_paper_mode_fuses_every_fix(tiny: Path) -> None:
     paper = evaluate_filters(tiny, [query], paper=True)[query]
     gated = evaluate_filters(tiny, [query], paper=True, reject_outliers=True)[query]
     assert "settings" not in paper  # the paper's output keeps today's keys only
+    assert "extrapolated_fraction" not in paper["measurement"]  # no support flag there
     for name in METHOD_NAMES:
         assert paper[name]["n_rejected"] == 0
         assert 0 <= gated[name]["n_rejected"] < gated["measurement"]["n_frames"]
