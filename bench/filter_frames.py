@@ -20,7 +20,7 @@ import numpy as np
 
 from app.domain.filters import PRODUCT_DEFAULTS, GaussianSumFilter, GsfConfig, SigmaPointFilter
 from app.domain.filters.credibility import belief_position
-from app.domain.types import Gaussian, Measurement
+from app.domain.types import Gaussian
 from app.evaluation.filters import (
     FilterEvaluation,
     filter_settings,
@@ -57,12 +57,7 @@ def main() -> None:
             for i in range(len(run.ok)):
                 t = float(run.timestamp[i])
                 if run.ok[i]:
-                    f = noise(i)
-                    m = Measurement(t, run.fix_xy[i], f.error, f.mixture if gsf else None,
-                                    persistent_fraction=f.persistent_fraction,
-                                    heading=float(run.match_heading[i]),
-                                    wrong_place_prob=f.wrong_place_prob,
-                                    wrong_place_cov=f.wrong_place_cov)  # fmt: skip
+                    m = noise(i).measurement(run, i, gsf)
                     belief = (flt.initialize(m) if belief is None
                               else flt.update(belief, m).posterior)  # type: ignore[arg-type]  # fmt: skip
                 elif belief is not None:

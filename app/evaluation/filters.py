@@ -80,6 +80,15 @@ class FixNoise:
     wrong_place_prob: float = 0.0
     wrong_place_cov: npt.NDArray[np.float64] | None = None
 
+    def measurement(self, run: QueryRun, i: int, gsf: bool) -> Measurement:
+        """Frame ``i``'s fix with this noise (the mixture only for a GSF)."""
+        return Measurement(float(run.timestamp[i]), run.fix_xy[i], self.error,
+                           self.mixture if gsf else None,
+                           persistent_fraction=self.persistent_fraction,
+                           heading=float(run.match_heading[i]),
+                           wrong_place_prob=self.wrong_place_prob,
+                           wrong_place_cov=self.wrong_place_cov)  # fmt: skip
+
 
 # frame index -> that frame's fix noise
 NoiseFn = Callable[[int], FixNoise]
@@ -204,12 +213,7 @@ def run_filter(
     for i in range(n):
         t = float(run.timestamp[i])
         if run.ok[i]:
-            f = noise(i)
-            m = Measurement(t, run.fix_xy[i], f.error, f.mixture if gsf else None,
-                            persistent_fraction=f.persistent_fraction,
-                            heading=float(run.match_heading[i]),
-                            wrong_place_prob=f.wrong_place_prob,
-                            wrong_place_cov=f.wrong_place_cov)  # fmt: skip
+            m = noise(i).measurement(run, i, gsf)
             if belief is None:
                 belief = flt.initialize(m)
             else:
