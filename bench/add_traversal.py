@@ -318,17 +318,21 @@ def main() -> None:
         print(f"add-traversal / full rebuild: {add_total['wall'] / full_wall:.1%} of the wall "
               f"time, {add_cpu / full_cpu:.1%} of the CPU time")  # fmt: skip
     else:  # the full L+1 rebuild from the subset's measured costs
-        n_full_pairs = (L + 1) * L
+        n_other = (L + 1) * L - 2 * L  # the full rebuild's pairs the add did not run
         fixed_map = full["build-map"]["client"]
         refit = add["models"]["client"]
         starts = 2 * start["workers"]  # build-map and build-error-models each start one
-        full_cpu = fixed_map + per_image * n_all + per_pair * n_full_pairs + refit + starts
+        new_pairs = add["models"]["workers"]  # the 2L pairs of the new one, as measured
+        full_cpu = fixed_map + per_image * n_all + new_pairs + per_pair * n_other + refit + starts
         print(f"computed full rebuild of the L+1 = {L + 1} map: {fixed_map:.0f} (client side of "
               f"build-map, measured on the subset) + {per_image:.3f} x {n_all} images + "
-              f"{per_pair:.1f} x {n_full_pairs} pairs + {refit:.0f} (the add's refit on the same "
-              f"records) + {starts:.0f} (two cluster starts) = {full_cpu:.0f} CPU-s")  # fmt: skip
+              f"{new_pairs:.0f} ({args.traversal}'s {2 * L} pairs as the add measured them) + "
+              f"{per_pair:.1f} x {n_other} other pairs + {refit:.0f} (the add's refit on the "
+              f"same records) + {starts:.0f} (two cluster starts) = {full_cpu:.0f} CPU-s")  # fmt: skip
         print(f"add-traversal / full rebuild: {add_cpu:.0f} / {full_cpu:.0f} CPU-s = "
-              f"{add_cpu / full_cpu:.1%} (add measured, full computed)")  # fmt: skip
+              f"{add_cpu / full_cpu:.1%} (add measured, full computed); "
+              f"{add_cpu / (full_cpu - per_pair * n_other + add_per_pair * n_other):.1%} if the "
+              f"other pairs cost what {args.traversal}'s did")  # fmt: skip
     big_l, per_t, n_big = args.project_traversals, args.project_per_traversal, args.project_images
     per_loc = per_pair / (n_all / len(src.traversal_names()))
     add_big = per_t * per_image + 2 * (big_l - 1) * per_t * per_loc
