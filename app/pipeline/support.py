@@ -65,7 +65,8 @@ def run_support(
 ) -> RunSupport:
     """Support of every fixed frame of the winner run of ``runs`` (one query traversal's
     pair runs against each database traversal); ``query_condition`` per frame as the
-    service estimates it (default: the run's own); ``alpha`` None: votes only."""
+    service estimates it (default: the run's own); ``alpha`` None: votes only (still
+    weighed by the map's between-pair offsets, which the votes' right-place chance uses)."""
     kpm = np.stack([r.n_kpm for r in runs])
     ok = np.stack([r.ok for r in runs])
     pick = np.where(ok.any(axis=0), np.where(ok, kpm, -1).argmax(axis=0), kpm.argmax(axis=0))
@@ -86,13 +87,14 @@ def run_support(
             u = model.predict(int(r.n_kpm[i]), float(r.match_heading[i]) - h,
                               kind="gaussian", group=model.group_for(qc[i]))  # fmt: skip
             xy = to_ego @ (np.asarray(r.fix_xy[i]) - np.asarray(w.fix_xy[i]))
-            fixes.append(TraversalFix(m, conditions.get(m, ""), xy, int(r.n_kpm[i]), u.covariance))
+            fixes.append(TraversalFix(m, conditions.get(m, ""), xy, int(r.n_kpm[i]), u.covariance,
+                                      u.wrong_place_prob, u.wrong_place_cov()))  # fmt: skip
         winner = next(f for f in fixes if f.traversal == m_w)
-        inliers = offsets = None
+        wm = models[m_w]
+        offsets = pair_offsets_of(wm.data)  # the ego frame, like the records
+        inliers = None
         if alpha is not None:
-            wm = models[m_w]
             inliers = inlier_evidence(wm.data, wm.group_for(qc[i]), winner.n_kpm, alpha)
-            offsets = pair_offsets_of(wm.data)  # the ego frame, like the records
         out.append(assess_support(winner, [f for f in fixes if f is not winner], level,
                                   inliers, offsets))  # fmt: skip
     return RunSupport(tuple(out))

@@ -176,7 +176,7 @@ def fix_support(
     def as_fix(c: VerifiedCandidate) -> TraversalFix:
         u = models.predict(c.traversal, c.n_kpm, c.pose.heading, condition, "gaussian")
         return TraversalFix(c.traversal, conditions.get(c.traversal, ""), c.pose.xy, c.n_kpm,
-                            u.covariance)  # fmt: skip
+                            u.covariance, u.wrong_place_prob, u.wrong_place_cov())  # fmt: skip
 
     w = result.winner
     others = [as_fix(c) for t, c in best.items() if t != w.traversal]

@@ -51,6 +51,7 @@ votes, when there are any, keep their shares as above.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -174,11 +175,17 @@ class TraversalFix:
     xy: FloatArray
     n_kpm: int
     covariance: FloatArray
+    # the model's chance that a fix of this n_kpm is a wrong place, and such errors'
+    # covariance (``Uncertainty.wrong_place_prob`` / ``wrong_place_cov``); 0 / None: none
+    wrong_place_prob: float = 0.0
+    wrong_place_cov: FloatArray | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class SupportVote:
-    """One condition's best fix against the winner: offset (2,) map frame, m2, agrees."""
+    """One condition's best fix against the winner: offset (2,) map frame, m2, agrees;
+    ``right_place`` the probability that the voter's fix is at the right place
+    (:func:`right_place_probability`), 1 when its model knows no wrong places."""
 
     condition: str
     traversal: str
@@ -187,6 +194,7 @@ class SupportVote:
     mahalanobis2: float
     agrees: bool
     covariance: FloatArray
+    right_place: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -197,6 +205,7 @@ class SupportVote:
             "distance_m": float(np.hypot(*self.offset)),
             "mahalanobis2": float(self.mahalanobis2),
             "agrees": bool(self.agrees),
+            "right_place_probability": float(self.right_place),
         }
 
 
@@ -213,10 +222,15 @@ class Support:
     offsets: tuple[FloatArray, FloatArray] | None = None
 
     @property
+    def disagree_probability(self) -> float:
+        """P(more of the right-place votes disagree with the winner than agree)."""
+        return majority_disagrees(self.votes)
+
+    @property
     def votes_disagree(self) -> bool:
-        """More of the other conditions' best fixes disagree with the winner than agree."""
-        k = len(self.disagreeing)
-        return k > len(self.votes) - k
+        """More likely than not, more of the other conditions' right-place best fixes
+        disagree with the winner than agree (all at the right place: a plain majority)."""
+        return self.disagree_probability > 0.5
 
     @property
     def extrapolated(self) -> bool:
@@ -233,7 +247,8 @@ class Support:
         else:
             why = (
                 f"{k} of {n} other conditions' best fixes disagree with the winner "
-                f"({self.winner}) beyond the models' {self.level:g} region"
+                f"({self.winner}) beyond the models' {self.level:g} region (probability "
+                f"{self.disagree_probability:.2f} that most right-place ones do)"
             )
         e = self.inliers
         if e is not None and e.judged:
@@ -247,6 +262,7 @@ class Support:
             "votes": [v.to_dict() for v in self.votes],
             "disagreeing": k,
             "voting_conditions": n,
+            "disagree_probability": float(self.disagree_probability),
             "inliers": None if e is None else e.to_dict(),
             "widened_by": self.widened_by,
             "summary": why,
@@ -265,6 +281,57 @@ class Support:
         if e is not None and e.below and self.offsets is not None and len(self.offsets[0]):
             parts.append("pair_offsets")
         return "+".join(parts) or None
+
+
+def _gauss_pdf(d: FloatArray, mean: FloatArray, cov: FloatArray) -> float:
+    x = np.asarray(d, float) - np.asarray(mean, float)
+    c = np.asarray(cov, float)
+    return float(np.exp(-0.5 * x @ np.linalg.solve(c, x)) / (2 * np.pi * np.sqrt(np.linalg.det(c))))
+
+
+def right_place_probability(
+    vote: TraversalFix,
+    winner: TraversalFix,
+    d: FloatArray,
+    offsets: tuple[FloatArray, FloatArray] | None,
+) -> float:
+    """P(the voter's fix is at the right place | its offset ``d`` from the winner).
+
+    Prior: its own bin's wrong-place rate ``q`` (``vote.wrong_place_prob``). At the
+    right place, d = e_vote - e_winner with e_vote ~ N(0, C_vote) and the winner's error
+    one of the map's between-pair offsets (``offsets``: each pair once, the same-kind
+    ones near 0, so this also covers agreement). At a wrong place, d ~ N(0, wrong-place
+    covariance + C_w). Bayes' rule; no parameter. A model file without the offsets
+    leaves the prior, 1 - q."""
+    q = float(vote.wrong_place_prob)
+    if q <= 0.0 or vote.wrong_place_cov is None:
+        return 1.0
+    if offsets is None or not len(offsets[0]):
+        return 1.0 - q
+    cv, cw = np.asarray(vote.covariance, float), np.asarray(winner.covariance, float)
+    means, covs = offsets
+    right = float(np.mean([_gauss_pdf(d, -m, cv + c) for m, c in zip(means, covs, strict=True)]))
+    wrong = _gauss_pdf(d, np.zeros(2), np.asarray(vote.wrong_place_cov, float) + cw)
+    num = (1.0 - q) * right
+    den = num + q * wrong
+    return float(num / den) if den > 0.0 else 1.0 - q
+
+
+def majority_disagrees(votes: Sequence[SupportVote]) -> float:
+    """P(more of the right-place votes disagree than agree), each vote at the right
+    place independently with its ``right_place`` probability (no right-place vote: no
+    majority). With every vote at the right place: 1 or 0, the plain majority."""
+    total = 0.0
+    for valid in itertools.product((False, True), repeat=len(votes)):
+        p, k_dis, k_agree = 1.0, 0, 0
+        for v, ok in zip(votes, valid, strict=True):
+            p *= v.right_place if ok else 1.0 - v.right_place
+            if ok:
+                k_dis += not v.agrees
+                k_agree += v.agrees
+        if k_dis > k_agree:
+            total += p
+    return total
 
 
 def assess_support(
@@ -290,11 +357,11 @@ def assess_support(
         d = np.asarray(f.xy, float) - np.asarray(winner.xy, float)
         cov = np.asarray(winner.covariance, float) + np.asarray(f.covariance, float)
         m2 = float(d @ np.linalg.solve(cov, d))
+        r = right_place_probability(f, winner, d, offsets)
         votes.append(SupportVote(c, f.traversal, int(f.n_kpm), d, m2, bool(m2 <= limit),
-                                 np.asarray(f.covariance, float)))  # fmt: skip
-    k = sum(not v.agrees for v in votes)
+                                 np.asarray(f.covariance, float), r))  # fmt: skip
     below = inliers is not None and inliers.below and offsets is not None and len(offsets[0]) > 0
-    status = EXTRAPOLATED if k > len(votes) - k or below else SUPPORTED
+    status = EXTRAPOLATED if majority_disagrees(votes) > 0.5 or below else SUPPORTED
     return Support(status, tuple(votes), level, winner.traversal, inliers, offsets)
 
 
@@ -303,10 +370,11 @@ def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray,
     by = (support.widened_by or "").split("+")
     w0: float = 1.0
     alts: list[tuple[float, FloatArray, FloatArray]] = []
-    if "votes" in by:  # each vote and the winner count once
-        n, dis = len(support.votes), support.disagreeing
-        share = 1.0 / (n + 1)
-        w0, alts = 1.0 - share * len(dis), [(share, -v.offset, v.covariance) for v in dis]
+    if "votes" in by:  # the winner and each vote count once, a vote by its right-place chance
+        dis = support.disagreeing
+        n_eff = 1.0 + sum(v.right_place for v in support.votes)
+        alts = [(v.right_place / n_eff, -v.offset, v.covariance) for v in dis]
+        w0 = 1.0 - sum(w for w, _, _ in alts)
     if "pair_offsets" in by:  # the winner's cell has no evidence: its share goes to the map's pairs
         assert support.offsets is not None
         means, covs = support.offsets
