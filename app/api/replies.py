@@ -120,6 +120,11 @@ class SupportVoteOut(Closed):
     distance_m: float
     mahalanobis2: float = Field(description="offset against both models' covariances")
     agrees: bool = Field(description="mahalanobis2 within the chi-square quantile of level")
+    right_place_probability: float = Field(
+        description="chance that this fix is at the right place, from its n_kpm bin's "
+        "wrong-place rate and its offset (a lane or misalignment away vs a wrong place); "
+        "the vote counts by it"
+    )
 
 
 class InlierEvidenceOut(Closed):
@@ -141,6 +146,10 @@ class SupportEvidenceOut(Closed):
     votes: list[SupportVoteOut] = Field(description="one per other condition that verified")
     disagreeing: int
     voting_conditions: int
+    disagree_probability: float = Field(
+        description="chance that most right-place votes disagree; the votes flag the fix "
+        "above 0.5"
+    )
     inliers: InlierEvidenceOut | None = Field(
         description="the winner's inliers against its cell's records (null: a model file "
         "from before the cue)"
@@ -155,7 +164,8 @@ class SupportOut(Closed):
     """Whether the map holds training evidence of this fix's kind (docs/service.md)."""
 
     status: Literal["supported", "extrapolated"] = Field(
-        description="extrapolated: most other conditions' best fixes contradict the winner "
+        description="extrapolated: more likely than not, most other conditions' right-place "
+        "best fixes contradict the winner "
         "(its regions widened by their offsets), or it has fewer inliers than all but alpha "
         "of its model cell's records (widened by the map's between-pair offsets)"
     )

@@ -14,16 +14,25 @@ the query's lane: they disagree with the winner by more than the models allow.
 covariances, ``m2 = d^T (C_w + C_b)^-1 d`` (both errors about the query's true
 position, taken independent, which over-states the spread of d: they share the query's
 own misalignment). A vote *disagrees* when m2 exceeds the chi-square quantile of
-``level`` (2 dof). The fix is ``extrapolated`` when more condition votes disagree than
-agree, else ``supported``; no vote (one condition verified) is ``supported`` with that
-said in the evidence. No ground truth is used.
+``level`` (2 dof). A voter's fix can itself be a wrong place: at night the only vote is
+often a day or snow traversal verified with 24-40 inliers, tens to hundreds of metres
+off, and one such vote was a majority of one (fleet bundle: 11-14 % of three night
+drives flagged by it, widened to 120-138 m). So each vote counts by the probability
+that its fix is at the right place (:func:`right_place_probability`): the prior is its
+n_kpm bin's wrong-place rate (``Uncertainty.wrong_place_prob``), the likelihoods are
+its offset under the map's between-pair offsets (a lane or a misalignment away, or
+agreeing) and under the wrong-place spread. The fix is ``extrapolated`` when it is more
+likely than not that more of the right-place votes disagree than agree
+(:func:`majority_disagrees`; with every vote sure, the plain majority), else
+``supported``; no vote (one condition verified) is ``supported`` with that said in the
+evidence. No ground truth is used, and nothing is tuned: 1/2 is "more likely than not".
 
 **Widening** (:func:`widen_gaussian`, :func:`widen_gmm`). An extrapolated fix's error
 is, with the evidence at hand, either the winner's model (the winner is right) or the
-offset to a disagreeing condition's fix (that condition is right). Each condition vote
-and the winner count once: the winner keeps weight 1 - k / (n + 1) for k disagreeing
-of n votes, each disagreeing fix gets 1 / (n + 1), a component at error -d with that
-fix's model covariance. No factor is tuned: the weights are vote counts and the
+offset to a disagreeing condition's fix (that condition is right). The winner counts
+once and each vote by its right-place probability r: with N = 1 + sum r over the n
+votes, each disagreeing fix gets r / N, a component at error -d with that fix's model
+covariance, and the winner the rest (all votes sure: 1 / (n + 1) each). No factor is tuned: the weights are vote counts and the
 spread is the observed disagreement. A supported fix is returned unchanged.
 
 **Second cue: the winner's inliers against its cell's own records** (:class:`InlierEvidence`).

@@ -203,3 +203,57 @@ def test_pair_offsets_are_each_pairs_median_and_scatter() -> None:
     means, covs = pair_offsets_of({"pair_offsets": list(rows.values())}, np.pi / 2)  # type: ignore[misc]
     assert means[1] == pytest.approx([-4.5, 0.5], abs=0.2)  # rotated into the map frame
     assert pair_offsets(recs, min_records=n + 1) == []
+
+
+# -- votes weighed by their chance of being at the right place -------------------------
+
+WRONG = 400.0 * np.eye(2)  # wrong places spread +-20 m
+
+
+def weak_vote(traversal: str, condition: str, xy: tuple[float, float], q: float) -> TraversalFix:
+    """A voter that verified with few inliers: its bin's wrong-place rate is ``q``."""
+    return TraversalFix(traversal, condition, np.asarray(xy, float), 25, TIGHT, q, WRONG)
+
+
+def test_one_vote_tens_of_metres_off_is_a_wrong_place_not_a_lane() -> None:
+    far = assess_support(WINNER, [weak_vote("sunny_1", "sunny", (2.0, 30.0), 0.2)],
+                         offsets=LANES)  # fmt: skip
+    lane = assess_support(WINNER, [weak_vote("sunny_1", "sunny", (0.1, -4.5), 0.2)],
+                          offsets=LANES)  # fmt: skip
+    # both disagree beyond the models; only the one a lane away is believed
+    assert not far.votes[0].agrees and not lane.votes[0].agrees
+    assert far.votes[0].right_place < 0.01 and far.status == SUPPORTED
+    assert lane.votes[0].right_place > 0.99 and lane.status == EXTRAPOLATED
+    assert far.evidence()["votes"][0]["right_place_probability"] < 0.01
+    # with no wrong-place rate the vote counts whole, as a plain majority
+    sure = TraversalFix("sunny_1", "sunny", np.array([2.0, 30.0]), 25, TIGHT)
+    assert assess_support(WINNER, [sure], offsets=LANES).status == EXTRAPOLATED
+    # a model file without the pair offsets: the bin's rate alone (0.8 at the right place)
+    prior = assess_support(WINNER, [weak_vote("sunny_1", "sunny", (2.0, 30.0), 0.2)])
+    assert prior.votes[0].right_place == pytest.approx(0.8) and prior.status == EXTRAPOLATED
+
+
+def test_majority_of_right_place_votes_by_enumeration() -> None:
+    from app.domain.error_model.support import SupportVote, majority_disagrees
+
+    def vote(agrees: bool, r: float) -> SupportVote:
+        return SupportVote("c", "t", 30, np.zeros(2), 0.0, agrees, TIGHT, r)
+
+    assert majority_disagrees([]) == 0.0
+    assert majority_disagrees([vote(False, 0.3)]) == pytest.approx(0.3)
+    # one disagreeing (0.9) and one agreeing (0.6): only the disagreeing one valid
+    assert majority_disagrees([vote(False, 0.9), vote(True, 0.6)]) == pytest.approx(0.9 * 0.4)
+    # two disagreeing: either valid one is a majority when the agreeing one is not valid
+    p = majority_disagrees([vote(False, 0.5), vote(False, 0.5), vote(True, 1.0)])
+    assert p == pytest.approx(0.25)
+
+
+def test_a_vote_widens_by_its_right_place_share() -> None:
+    lane = weak_vote("sunny_1", "sunny", (0.1, -4.5), 0.2)
+    half = TraversalFix("snow_1", "snow", np.array([0.2, -4.4]), 25, TIGHT, 0.0, None)
+    s = assess_support(WINNER, [lane, half], offsets=LANES)
+    assert s.widened_by == "votes"
+    w0, alts = alternatives(s)
+    r = s.votes[1].right_place  # sunny_1 (sorted by condition: snow, sunny)
+    assert [w for w, _, _ in alts] == pytest.approx([1 / (2 + r), r / (2 + r)])
+    assert w0 == pytest.approx(1.0 - (1 + r) / (2 + r))
