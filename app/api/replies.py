@@ -147,8 +147,7 @@ class SupportEvidenceOut(Closed):
     disagreeing: int
     voting_conditions: int
     disagree_probability: float = Field(
-        description="chance that most right-place votes disagree; the votes flag the fix "
-        "above 0.5"
+        description="chance that most right-place votes disagree; the votes flag the fix above 0.5"
     )
     inliers: InlierEvidenceOut | None = Field(
         description="the winner's inliers against its cell's records (null: a model file "
