@@ -30,6 +30,7 @@ from app.domain.error_model.support import (
     TraversalFix,
     assess_support,
     inlier_evidence,
+    pair_offset_weights,
     pair_offsets_of,
     widen_gaussian,
     widen_gmm,
@@ -96,7 +97,8 @@ def run_support(
         if alpha is not None:
             inliers = inlier_evidence(wm.data, wm.group_for(qc[i]), winner.n_kpm, alpha)
         out.append(assess_support(winner, [f for f in fixes if f is not winner], level,
-                                  inliers, offsets))  # fmt: skip
+                                  inliers, offsets,
+                                  pair_offset_weights(wm.data, winner.n_kpm)))  # fmt: skip
     return RunSupport(tuple(out))
 
 

@@ -24,6 +24,7 @@ from app.domain.error_model.support import (
     TraversalFix,
     assess_support,
     inlier_evidence,
+    pair_offset_weights,
     pair_offsets_of,
     widen_gaussian,
     widen_gmm,
@@ -183,7 +184,9 @@ def fix_support(
     wm = models.models[w.traversal]
     inliers = inlier_evidence(wm.data, wm.group_for(condition), w.n_kpm)
     offsets = pair_offsets_of(wm.data, w.pose.heading)  # into the map frame, like xy
-    return assess_support(as_fix(w), others, inliers=inliers, offsets=offsets)
+    weights = pair_offset_weights(wm.data, w.n_kpm)
+    return assess_support(as_fix(w), others, inliers=inliers, offsets=offsets,
+                          offset_weights=weights)  # fmt: skip
 
 
 def withheld(loc: Located) -> Located:

@@ -327,6 +327,9 @@ def fit_traversal(
 MIN_OFFSET_RECORDS = 50  # fixes a pair needs for its median offset to be stored
 
 
+PAIR_KPM_QUANTILES = 21  # n_kpm quantiles stored per pair (0, 5, ..., 100 %)
+
+
 def pair_offsets(
     records: ErrorRecords, min_records: int = MIN_OFFSET_RECORDS, floor: float = 0.25
 ) -> list[dict[str, Any]]:
@@ -336,7 +339,9 @@ def pair_offsets(
     deviations, ``wrong_place.far_radius``, left out; eigenvalues at least ``floor``
     m^2). From every pair's records (``records="pairs"``), not only the winners, so
     the kinds a map's winners avoid (another lane) are among them; stored as the
-    models' ``data["pair_offsets"]`` by ``pipeline.modelbuild.fit_models``."""
+    models' ``data["pair_offsets"]`` by ``pipeline.modelbuild.fit_models``, each with
+    the quantiles of its n_kpm (``n_kpm_quantiles``: how well that kind of pair matches,
+    which ``support.pair_offset_weights`` weighs a flagged fix's alternatives by)."""
     ok = records.only_ok()
     pid = pair_ids(ok)
     out: list[dict[str, Any]] = []
@@ -351,9 +356,11 @@ def pair_offsets(
         w, v = np.linalg.eigh(np.cov(d.T) if d.shape[0] > 2 else np.eye(2) * floor)
         cov = (v * np.maximum(w, floor)) @ v.T
         q, m = str(p).split("\x1f")
+        k = np.quantile(ok.n_kpm[pid == p].astype(float), np.linspace(0.0, 1.0, PAIR_KPM_QUANTILES))
         out.append({"pair": f"{q}->{m}", "n": int(e.shape[0]),
                     "offset": [round(float(x), 4) for x in o],
-                    "cov": [[round(float(x), 5) for x in row] for row in cov]})  # fmt: skip
+                    "cov": [[round(float(x), 5) for x in row] for row in cov],
+                    "n_kpm_quantiles": [round(float(x), 2) for x in k]})  # fmt: skip
     return out
 
 

@@ -54,8 +54,12 @@ kind), and a cell with fewer than :data:`MIN_EVIDENCE_RECORDS` own fixes is not 
 evidence behind it, so its share of the widening goes to the map's **between-pair offsets**
 (``data["pair_offsets"]``: every (query, database) traversal pair of the map's records,
 its median error and its scatter about it; same-kind pairs near zero, cross-lane ones
-metres out and more scattered): each pair counts once (no weight chosen); disagreeing
-votes, when there are any, keep their shares as above.
+metres out and more scattered), each pair by how much the fix is like it by its inliers
+(:func:`pair_offset_weights`: the density of the fix's n_kpm under the pair's own n_kpm
+distribution, stored as quantiles; a fix with too few inliers for its cell's kind is
+like the pairs that match that poorly, mostly across a lane, not the same-kind pairs
+near zero; with no quantiles stored each pair counts once); disagreeing votes, when
+there are any, keep their shares as above.
 """
 
 from __future__ import annotations
@@ -172,6 +176,29 @@ def pair_offsets_of(
     return means, covs
 
 
+def pair_offset_weights(data: Mapping[str, Any], n_kpm: int) -> FloatArray | None:
+    """How much each of the map's pairs (``data["pair_offsets"]``, same order) is like a
+    fix of ``n_kpm`` inliers: its density at n_kpm under the pair's own n_kpm
+    distribution (piecewise-linear CDF through its stored quantiles, taken over
+    +-max(2, n_kpm / 10) inliers), normalised; each pair counts once a priori. A fix
+    with few inliers for its cell is like the pairs that match as poorly (another lane
+    or condition), not like the cell's own kind. None: no quantiles stored (a file from
+    before them) or no pair has mass there (the caller counts every pair once)."""
+    rows = data.get("pair_offsets")
+    if not rows or any("n_kpm_quantiles" not in r for r in rows):
+        return None
+    h = max(2.0, 0.1 * float(n_kpm))
+    dens = []
+    for r in rows:
+        q = np.asarray(r["n_kpm_quantiles"], float)
+        q = q + 1e-9 * np.arange(q.size)  # ties (integer counts): strictly increasing
+        probs = np.linspace(0.0, 1.0, q.size)
+        f = np.interp([n_kpm - h, n_kpm + h], q, probs, left=0.0, right=1.0)
+        dens.append(float(f[1] - f[0]) / (2.0 * h))
+    w = np.asarray(dens)
+    return w / w.sum() if w.sum() > 0.0 else None
+
+
 @dataclass(frozen=True, slots=True)
 class TraversalFix:
     """One traversal's best verified fix for the query, with its model's covariance.
@@ -229,6 +256,8 @@ class Support:
     inliers: InlierEvidence | None = None
     # the map's between-pair offsets (means (P, 2), covariances (P, 2, 2)), answer's frame
     offsets: tuple[FloatArray, FloatArray] | None = None
+    # (P,) how much the winner is like each pair by its inliers (pair_offset_weights)
+    offset_weights: FloatArray | None = None
 
     @property
     def disagree_probability(self) -> float:
@@ -349,6 +378,7 @@ def assess_support(
     level: float = DEFAULT_SUPPORT_LEVEL,
     inliers: InlierEvidence | None = None,
     offsets: tuple[FloatArray, FloatArray] | None = None,
+    offset_weights: FloatArray | None = None,
 ) -> Support:
     """:class:`Support` of ``winner`` from the other traversals' best fixes and, when
     given, the inlier cue and the map's between-pair offsets in the frame of ``xy``
@@ -371,7 +401,7 @@ def assess_support(
                                  np.asarray(f.covariance, float), r))  # fmt: skip
     below = inliers is not None and inliers.below and offsets is not None and len(offsets[0]) > 0
     status = EXTRAPOLATED if majority_disagrees(votes) > 0.5 or below else SUPPORTED
-    return Support(status, tuple(votes), level, winner.traversal, inliers, offsets)
+    return Support(status, tuple(votes), level, winner.traversal, inliers, offsets, offset_weights)
 
 
 def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray, FloatArray]]]:
@@ -387,7 +417,10 @@ def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray,
     if "pair_offsets" in by:  # the winner's cell has no evidence: its share goes to the map's pairs
         assert support.offsets is not None
         means, covs = support.offsets
-        alts += [(w0 / len(means), m, c) for m, c in zip(means, covs, strict=True)]
+        pw = support.offset_weights
+        if pw is None or len(pw) != len(means):
+            pw = np.full(len(means), 1.0 / len(means))
+        alts += [(w0 * float(p), m, c) for p, m, c in zip(pw, means, covs, strict=True) if p > 0]
         w0 = 0.0
     return w0, alts
 

@@ -257,3 +257,35 @@ def test_a_vote_widens_by_its_right_place_share() -> None:
     r = s.votes[1].right_place  # sunny_1 (sorted by condition: snow, sunny)
     assert [w for w, _, _ in alts] == pytest.approx([1 / (2 + r), r / (2 + r)])
     assert w0 == pytest.approx(1.0 - (1 + r) / (2 + r))
+
+
+def test_a_fix_with_few_inliers_is_widened_toward_the_pairs_that_match_as_poorly() -> None:
+    from app.domain.error_model.support import pair_offset_weights
+
+    rng = np.random.default_rng(3)
+    n = 600
+    same = rng.normal(scale=0.3, size=(n, 2))  # same lane: many inliers
+    lane = np.array([0.0, 4.5]) + rng.normal(scale=0.5, size=(n, 2))  # across: 2-4x fewer
+    kpm = np.concatenate([rng.integers(200, 380, n), rng.integers(50, 180, n)])
+    text = lambda v: np.full(2 * n, v)  # noqa: E731
+    recs = ErrorRecords(kpm, np.concatenate([same, lane]), np.repeat(["a", "b"], n), text("q"),
+                        text("day"), text("day"), text("ok"))  # fmt: skip
+    data = {"pair_offsets": pair_offsets(recs)}
+    assert [r["pair"] for r in data["pair_offsets"]] == ["q->a", "q->b"]
+    w_low, w_high = pair_offset_weights(data, 90), pair_offset_weights(data, 300)
+    assert w_low is not None and w_high is not None
+    assert w_low[1] == pytest.approx(1.0) and w_high[0] == pytest.approx(1.0)
+    mid = pair_offset_weights(data, 190)  # between the two: both count
+    assert mid is not None and 0.2 < mid[0] < 0.8
+    # files from before the quantiles, or an n_kpm no pair has: every pair once
+    old = {"pair_offsets": [{k: v for k, v in r.items() if k != "n_kpm_quantiles"}
+                            for r in data["pair_offsets"]]}  # fmt: skip
+    assert pair_offset_weights(old, 90) is None and pair_offset_weights(data, 5000) is None
+    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+    weak = inlier_evidence(model.data, "same_condition", 90)
+    offsets = pair_offsets_of(data)
+    s = assess_support(WINNER, [], inliers=weak, offsets=offsets, offset_weights=w_low)
+    w0, alts = alternatives(s)
+    assert w0 == 0.0 and len(alts) == 1 and alts[0][1] == pytest.approx([0.0, 4.5], abs=0.1)
+    even = assess_support(WINNER, [], inliers=weak, offsets=offsets)
+    assert [w for w, _, _ in alternatives(even)[1]] == pytest.approx([0.5, 0.5])
