@@ -84,9 +84,9 @@ SUPPORTED, EXTRAPOLATED = "supported", "extrapolated"
 SUPPORT_STATUSES = (SUPPORTED, EXTRAPOLATED)
 DEFAULT_SUPPORT_LEVEL = 0.997  # the grid's top level: "beyond what the models allow"
 #: the inlier cue's false-flag rate where the map has the fix's kind (module doc). 0.05:
-#: half the 10 % the flag may cost there; on the fleet bundle's night_2 fold 0.01-0.10
-#: flag 99.0-100 % and 0.02 adds no flag on the 15 held-out drives. The
-#: leave-one-fold-out choice is ``bench/support_flag.py --alphas`` (not run to the end yet)
+#: half the 10 % the flag may cost there, set in advance. The leave-one-fold-out choice
+#: (``bench/support_flag.py --alphas``, docs/error_models.md) picks 0.1 in 8 of 9 folds,
+#: which flags up to 20.7 % of a fleet drive the folds do not see (0.05: <= 9.0 %)
 DEFAULT_INLIER_ALPHA = 0.05
 MIN_EVIDENCE_RECORDS = 50  # own fixes a cell needs before the inlier cue judges by it
 EVIDENCE_QUANTILES = 101  # n_kpm quantiles stored per cell (0, 1, ..., 100 %)
