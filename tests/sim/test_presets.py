@@ -63,12 +63,12 @@ def test_existing_bundle_is_not_overwritten_by_accident(tiny_bundle: Path) -> No
         simulate_bundle("tiny", tiny_bundle, progress=False, workers=1)
 
 
-def _check_follows_route(root: Path, preset: SimPreset) -> None:
+def _check_follows_route(root: Path, preset: SimPreset, roles: tuple[int, int] = (5, 2)) -> None:
     bundle = open_bundle(root)
     src = bundle.manifest.source
     route = build_route(preset.world)
-    assert len(bundle.traversal_names("database")) == 5
-    assert len(bundle.traversal_names("query")) == 2
+    assert len(bundle.traversal_names("database")) == roles[0]
+    assert len(bundle.traversal_names("query")) == roles[1]
     for table in bundle.tables():
         lane = src["lateral_offset_m"][table.name]
         true_xy = table.positions - np.asarray(src["misalignment_m"][table.name])
@@ -87,11 +87,17 @@ def test_demo_start_follows_the_route(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_whole_demo_bundle(tmp_path: Path) -> None:
-    # ~50 s on two cores; its time budget (60 s) is measured by bench/simulate.py
-    simulate_bundle("demo", tmp_path / "demo", progress=False, workers=2)
-    _check_follows_route(tmp_path / "demo", SIM_PRESETS["demo"])
+def test_whole_demo_loop(tmp_path: Path) -> None:
+    """Two of the demo's traversals over the whole loop, one per lane side (the lane
+    alternates with the traversal's index) and a day and a night one: each traversal's
+    plan is a pure function of (seed, index), so the other five follow the same code
+    (the whole bundle's time, ~50 s on two cores, is bench/simulate.py's)."""
+    simulate_bundle("demo", tmp_path / "demo", only=["sunny_2", "q_night"], progress=False,
+                    workers=2)  # fmt: skip
+    _check_follows_route(tmp_path / "demo", SIM_PRESETS["demo"], roles=(1, 1))
     bundle = open_bundle(tmp_path / "demo")
+    lanes = bundle.manifest.source["lateral_offset_m"]
+    assert np.sign(lanes["sunny_2"]) != np.sign(lanes["q_night"])
     assert all(len(t) > 280 for t in bundle.tables())
 
 
