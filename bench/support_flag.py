@@ -14,10 +14,10 @@ runs (nothing is matched again):
 The flag has two parameters: the votes' level (``--levels``) and the inlier cue's alpha
 (``--alphas``, its false-flag rate where the map has the kind). Both are chosen here
 over the folds, never on the held-out drives: the targets are >= 80 % flagged where no
-partner is left and <= 10 % where one is. ``--alphas`` prints a leave-one-fold-out
-choice: for each fold, the alpha the other eight choose (the largest mean flagged over
-their no-partner folds with at most 10 % on every partner fold, the smaller alpha on a
-tie) and the fold's own flag rate at it.
+partner is left and <= 10 % where one is. Several ``--alphas`` (or ``--levels``) print a
+leave-one-fold-out choice: for each fold, the value the other eight choose (the largest
+mean flagged over their no-partner folds with at most 10 % on every partner fold, the
+smaller value on a tie) and the fold's own flag rate at it.
 
     .venv/bin/python bench/support_flag.py /work/data/issue15/fleet --queries fleet_sunny_01,...
 """
@@ -118,11 +118,14 @@ def _fmt(row: dict[str, Any]) -> str:
     )
 
 
-def choose_alpha(rows: Sequence[dict[str, Any]], folds: Sequence[str]) -> float | None:
-    """The alpha the ``folds`` choose (module doc); None if none keeps partner folds <= 10 %."""
+def choose_alpha(
+    rows: Sequence[dict[str, Any]], folds: Sequence[str], key: str = "alpha"
+) -> float | None:
+    """The alpha (or ``key="level"``: the level) the ``folds`` choose (module doc); None if
+    none keeps partner folds <= 10 %."""
     best: tuple[float, float] | None = None
-    for a in sorted({r["alpha"] for r in rows if r["alpha"] is not None}):
-        sel = [r for r in rows if r["alpha"] == a and r["traversal"] in folds]
+    for a in sorted({r[key] for r in rows if r[key] is not None}):
+        sel = [r for r in rows if r[key] == a and r["traversal"] in folds]
         if any(r["flagged"] > 0.10 for r in sel if r["partner"] is True):
             continue
         no = [r["flagged"] for r in sel if r["partner"] is False]
@@ -183,6 +186,16 @@ def main() -> None:
             f = "-" if r is None else f"{100 * r['flagged']:.1f}"
             print(f"| {held} | {a} | {f} |")
         print(f"all 9 folds choose alpha {choose_alpha(lv, database)}")
+    if len(levels) > 1:
+        print("\nleave-one-fold-out choice of the level (alpha "
+              f"{alphas[0]}): | held-out fold | level the other 8 choose | its flagged % |")  # fmt: skip
+        la = [r for r in rows if r["alpha"] == alphas[0]]
+        for held in database:
+            lv_ = choose_alpha(la, [t for t in database if t != held], key="level")
+            r = next((r for r in la if r["traversal"] == held and r["level"] == lv_), None)
+            f = "-" if r is None else f"{100 * r['flagged']:.1f}"
+            print(f"| {held} | {lv_} | {f} |")
+        print(f"all 9 folds choose level {choose_alpha(la, database, key='level')}")
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1))
     print(f"\n{time.perf_counter() - t0:.0f} s")

@@ -29,7 +29,7 @@ EXAMPLE = {
                     "bounds_m": {"0.68": 0.9, "0.95": 2.1, "0.997": 7.5},
                     "gmm": [{"weight": 0.9, "mean": [0.1, 0.0], "covariance": [[0.5, 0.0], [0.0, 0.2]]}]},
     "error_model_version": "v20261213T012200Z-3fa2c1", "map_version": "m3f9c2a01b7de",
-    "support": {"status": "supported", "evidence": {"cue": "per-traversal fixes + inliers", "level": 0.997,
+    "support": {"status": "supported", "evidence": {"cue": "per-traversal fixes + inliers", "level": 0.99,
                 "votes": [{"condition": "night", "traversal": "night_1", "n_kpm": 64,
                            "offset_m": [0.4, -0.2], "distance_m": 0.45, "mahalanobis2": 0.8,
                            "agrees": True, "right_place_probability": 0.98}],

@@ -82,7 +82,10 @@ from app.domain.types import FloatArray, GaussianMixture, rotation
 
 SUPPORTED, EXTRAPOLATED = "supported", "extrapolated"
 SUPPORT_STATUSES = (SUPPORTED, EXTRAPOLATED)
-DEFAULT_SUPPORT_LEVEL = 0.997  # the grid's top level: "beyond what the models allow"
+#: the votes' level: chosen by the leave-one-fold-out rule over the fleet bundle's 9
+#: folds (``bench/support_flag.py --levels 0.99,0.997,0.999``: every fold's other eight
+#: choose 0.99; docs/error_models.md)
+DEFAULT_SUPPORT_LEVEL = 0.99
 #: the inlier cue's false-flag rate where the map has the fix's kind (module doc). 0.05:
 #: half the 10 % the flag may cost there, set in advance. The leave-one-fold-out choice
 #: (``bench/support_flag.py --alphas``, docs/error_models.md) picks 0.1 in 8 of 9 folds,
