@@ -89,7 +89,7 @@ DEFAULT_SUPPORT_LEVEL = 0.99
 #: the inlier cue's false-flag rate where the map has the fix's kind (module doc). 0.05:
 #: half the 10 % the flag may cost there, set in advance. The leave-one-fold-out choice
 #: (``bench/support_flag.py --alphas``, docs/error_models.md) picks 0.1 in 8 of 9 folds,
-#: which flags up to 20.7 % of a fleet drive the folds do not see (0.05: <= 9.0 %)
+#: which flags up to 21.1 % of a fleet drive the folds do not see (0.05: <= 10.0 %)
 DEFAULT_INLIER_ALPHA = 0.05
 MIN_EVIDENCE_RECORDS = 50  # own fixes a cell needs before the inlier cue judges by it
 EVIDENCE_QUANTILES = 101  # n_kpm quantiles stored per cell (0, 1, ..., 100 %)
