@@ -93,7 +93,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                           settings.rate_limit.api_key_header])  # fmt: skip
     app.state.rate_limiter = rate_limiter(settings)
     app.add_middleware(RateLimitMiddleware, limiter=app.state.rate_limiter)  # outermost
-    for module in (health, localize, sessions, stream, admin):
+    # sessions first: FastAPI matches routes in order, and a session update is the
+    # busiest request (no path of the others overlaps its prefix)
+    for module in (sessions, health, localize, stream, admin):
         app.include_router(module.router)
     for module in (map_data, error_models, metrics_summary, session_events):
         app.include_router(module.router)

@@ -2,7 +2,8 @@
 one ``redis-server`` (append-only file on), two ``credloc serve`` replicas on it and an
 ``nginx`` in front, each a child process that can be killed and restarted.
 
-nginx retries a request on the other replica when the one it chose refuses or drops the
+nginx routes a session's requests to one replica (``hash`` on the session id) and
+retries a request on the other replica when the one it chose refuses or drops the
 connection (``proxy_next_upstream error timeout non_idempotent``): safe for session
 updates only because they carry an ``Idempotency-Key`` (the re-sent update is a replay),
 and what lets a fleet ride through a replica's death without seeing it.
@@ -40,7 +41,15 @@ http {{
     scgi_temp_path {dir}/scgi;
     client_max_body_size 16m;
     client_body_buffer_size 16m;  # bodies stay in memory: a retry to the other replica re-sends them
+    # a session's requests go to one replica (hash of its id; other requests spread by
+    # their request id), so the replica's last write of the session is the stored one and
+    # its update skips a read; a dead replica's sessions move to the other
+    map $uri $credloc_route {{
+        ~^/v1/sessions/(?<session>[^/]+) $session;
+        default $request_id;
+    }}
     upstream credloc {{
+        hash $credloc_route consistent;
         server 127.0.0.1:{port_a} max_fails=1 fail_timeout=2s;
         server 127.0.0.1:{port_b} max_fails=1 fail_timeout=2s;
         keepalive 64;

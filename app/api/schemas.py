@@ -61,16 +61,19 @@ Covariance = Annotated[
 def _check_cov(c: list[list[float]]) -> list[list[float]]:
     if len(c) != 2 or any(len(row) != 2 for row in c):
         raise ValueError("covariance must be a finite 2x2 matrix")
-    a = np.asarray(c, dtype=float)
-    if not np.all(np.isfinite(a)):
+    # four numbers: plain floats, not numpy (whose per-call cost is most of a check)
+    (a, b), (b_t, d) = c
+    if not all(math.isfinite(v) for v in (a, b, b_t, d)):
         raise ValueError("covariance must be a finite 2x2 matrix")
-    if np.abs(a).max() > MAX_VARIANCE_M2:
+    biggest = max(abs(a), abs(b), abs(b_t), abs(d))
+    if biggest > MAX_VARIANCE_M2:
         raise ValueError(f"covariance entries must be at most {MAX_VARIANCE_M2:g} m^2 in size")
-    # np.allclose(a, a.T, atol=...) written out (finite values; isclose's generality is slow)
-    atol = 1e-9 * max(1.0, float(np.abs(a).max()))
-    if (np.abs(a - a.T) > atol + 1e-5 * np.abs(a.T)).any():
+    # np.allclose(a, a.T, atol=...) written out for the one off-diagonal pair
+    atol = 1e-9 * max(1.0, biggest)
+    if abs(b - b_t) > atol + 1e-5 * min(abs(b), abs(b_t)):
         raise ValueError("covariance must be symmetric")
-    if np.linalg.eigvalsh(a).min() <= 0:
+    # LAPACK's eigenvalues, as the filter's factorisations see the matrix
+    if np.linalg.eigvalsh(np.array(c, dtype=float)).min() <= 0:
         raise ValueError("covariance must be positive definite")
     return c
 

@@ -18,7 +18,7 @@ FloatArray = npt.NDArray[np.float64]
 
 def _as_float(a: Any, name: str) -> FloatArray:
     arr = np.asarray(a, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():  # the method: np.all's dispatch costs more than the test
         raise ValueError(f"{name} has non-finite values")
     return arr
 
@@ -27,8 +27,10 @@ def _check_cov(cov: FloatArray, n: int, name: str = "cov") -> None:
     if cov.shape != (n, n):
         raise ValueError(f"{name} must be ({n}, {n}), got {cov.shape}")
     # np.allclose(cov, cov.T, rtol=1e-6, atol=1e-9) written out: the same test on finite
-    # values without isclose's generality, which cost ~0.5 ms per session update
-    if (np.abs(cov - cov.T) > 1e-9 + 1e-6 * np.abs(cov.T)).any():
+    # values without isclose's generality, which cost ~0.5 ms per session update; an
+    # exactly symmetric matrix (the usual case) needs no tolerance
+    d = cov - cov.T
+    if d.any() and (np.abs(d) > 1e-9 + 1e-6 * np.abs(cov.T)).any():
         raise ValueError(f"{name} must be symmetric")
 
 

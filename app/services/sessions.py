@@ -29,13 +29,13 @@ from app.domain.filters import (
     SpfBelief,
     SpfConfig,
     Update,
-    filter_state_from_dict,
     filter_state_to_dict,
     product_config,
 )
 from app.domain.filters.credibility import belief_position, credible_area
 from app.domain.filters.integrity import chi2_threshold
 from app.domain.filters.start import Anchor, motion_between, unknown_motion
+from app.domain.filters.state import filter_state_parts
 from app.domain.types import Measurement
 from app.storage.redis_sessions import RedisSessionStore
 from app.storage.session_feed import RedisFeed, SessionFeed
@@ -53,6 +53,7 @@ from app.storage.sessions import (
 CREDIBLE_LEVELS = (0.68, 0.95, 0.997)
 # Monte Carlo size for mixture credible areas in replies: ~1 ms, areas to a few percent
 AREA_SAMPLES = 4000
+CONFIGS_KEPT = 256  # parsed filter configs a replica keeps (SessionService._config)
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,10 +112,17 @@ class SessionService:
         self.defaults = defaults or SessionDefaults()
         self.feed = feed  # where committed updates are announced (live streams)
         self._filters: dict[str, SigmaPointFilter | GaussianSumFilter] = {}
+        # a stored config's text -> its parsed config: parsing it anew costs a few
+        # percent of a fix (bounded: a client's options make configs)
+        self._configs: dict[tuple[str, str], SpfConfig | GsfConfig] = {}
+        self._config_filters: dict[int, tuple[Any, SigmaPointFilter | GaussianSumFilter]] = {}
         self.probe_failures = 0  # pings and counts the store did not answer (for /metrics)
 
     def _filter(self, config: SpfConfig | GsfConfig) -> SigmaPointFilter | GaussianSumFilter:
         # filters are stateless apart from their config: share one per config
+        kept = self._config_filters.get(id(config))
+        if kept is not None and kept[0] is config:  # a config from _config: no repr
+            return kept[1]
         key = repr(config)
         if key not in self._filters:
             self._filters[key] = (
@@ -306,14 +314,21 @@ class SessionService:
         self, record: SessionRecord
     ) -> tuple[SpfConfig | GsfConfig, SpfBelief | GsfBelief | None]:
         if record.state is None:
-            cfg_dict = record.options["config"]
-            config = (
-                SpfConfig.from_dict(cfg_dict)
-                if record.filter == "spf"
-                else GsfConfig.from_dict(cfg_dict)
-            )
-            return config, None
-        return filter_state_from_dict(record.state)
+            return self._config(record.filter, record.options["config"]), None
+        kind, config, belief = filter_state_parts(record.state)
+        return self._config(kind, config), belief
+
+    def _config(self, kind: str, stored: dict[str, Any]) -> SpfConfig | GsfConfig:
+        key = (kind, repr(stored))
+        config = self._configs.get(key)
+        if config is None:
+            config = (SpfConfig if kind == "spf" else GsfConfig).from_dict(stored)
+            if len(self._configs) >= CONFIGS_KEPT:
+                self._configs.clear()
+                self._config_filters.clear()
+            self._configs[key] = config
+            self._config_filters[id(config)] = (config, self._filter(config))
+        return config
 
 
 def _start(

@@ -26,6 +26,7 @@ be asked afterwards). Re-sending such an update with its idempotency key is safe
 from __future__ import annotations
 
 import json
+import threading
 import uuid
 from collections.abc import Callable
 from typing import Any
@@ -89,8 +90,33 @@ return 1
 """
 
 
+LAST_WRITTEN_KEPT = 2048  # sessions whose last write a replica remembers (RedisSessionStore)
+RECENT_KEYS = 16  # idempotency keys remembered with it (a re-send of one reads first)
+
+
+def _never_sent(exc: BaseException) -> bool:
+    """A connection error from connecting (refused, no such socket): the command never
+    left this process, so it was not applied (Redis down, not a broken commit)."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, (ConnectionRefusedError, FileNotFoundError)):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
 class RedisSessionStore:
     """Redis-backed store; a compare-and-set script makes updates safe across replicas.
+
+    The store remembers the record it last wrote per session (``LAST_WRITTEN_KEPT``
+    sessions): the next update of that session computes on it without reading, and the
+    compare-and-set refuses it if anything wrote meanwhile (then it reads, as always).
+    With a proxy that routes a session to one replica this saves a round trip per
+    update; a session seen to be written elsewhere (a proxy spreading it) is read first
+    from then on, so each such session wastes at most one computed update. A re-send of
+    one of the session's last ``RECENT_KEYS`` keys reads first, so it is answered from the
+    stored reply without computing; an older re-send may compute once before the script
+    refuses it and the stored reply answers it (the change is pure: nothing is written).
 
     redis-py's own retries are off: re-sending a ``SET NX``, ``DEL`` or ``EXEC`` whose
     first try landed before the connection broke would report a conflict, an unknown
@@ -128,6 +154,37 @@ class RedisSessionStore:
         self.idempotency_window_s = idempotency_window_s
         self._window_ms = max(1, int(idempotency_window_s * 1000))
         self._lease_ms = max(1, int(claim_lease_s * 1000))
+        # session id -> (the record's JSON as written, the record, the last keys applied
+        # here); sessions written by another replica too (not remembered again)
+        self._last: dict[str, tuple[str, SessionRecord, tuple[str, ...]]] = {}
+        self._shared: set[str] = set()
+        self._last_lock = threading.Lock()
+
+    def _recall(self, session_id: str) -> tuple[str, SessionRecord, tuple[str, ...]] | None:
+        """The record this replica last wrote for the session, taken out (a concurrent
+        update of the session on this replica reads it from Redis)."""
+        with self._last_lock:
+            return self._last.pop(session_id, None)
+
+    def _remember(
+        self, session_id: str, raw: str, record: SessionRecord, keys: tuple[str, ...]
+    ) -> None:
+        with self._last_lock:
+            if session_id in self._shared:
+                return
+            if len(self._last) >= LAST_WRITTEN_KEPT:
+                self._last.pop(next(iter(self._last)))  # the longest unused
+            self._last[session_id] = (raw, record, keys[-RECENT_KEYS:])
+
+    def _written_elsewhere(self, session_id: str) -> None:
+        with self._last_lock:
+            if len(self._shared) >= LAST_WRITTEN_KEPT:
+                self._shared.clear()
+            self._shared.add(session_id)
+
+    def _forget(self, session_id: str) -> None:
+        with self._last_lock:
+            self._last.pop(session_id, None)
 
     def _key(self, session_id: str) -> str:
         return f"{self.prefix}{session_id}"
@@ -201,6 +258,7 @@ class RedisSessionStore:
 
         # a second try finding nothing: the first one deleted it before its reply was lost;
         # the keys' replies expire within the window (a replay to a deleted session is 404)
+        self._forget(session_id)
         if not self._call(delete) and tries[0] == 1:
             raise UnknownSession(f"no session {session_id!r}")
 
@@ -262,29 +320,55 @@ class RedisSessionStore:
         key = self._key(session_id)
         ikey = None if idem is None else self._idem_key(session_id, idem.key)
         broken = 0  # connections lost so far (one is retried: a pooled one found dead)
+        recalled = self._recall(session_id)  # what this replica wrote last, unread
+        keys = () if recalled is None else recalled[2]
+        if recalled is not None and idem is not None and idem.key in keys:
+            recalled = None  # a re-send of a recent key: read its stored reply
+        keys = (*keys, idem.key) if idem is not None else keys
         for _ in range(self.retries):
             new: SessionRecord | None = None  # set once the commit is under way
             change: Change | None = None
             try:
-                raw, seen = self._read(key, ikey)
-                if raw is None:
-                    raise UnknownSession(f"no session {session_id!r}")
-                if seen is not None:
-                    assert idem is not None
-                    return replay_of(session_id, json.loads(seen), idem)
-                old = SessionRecord.from_json(raw)
-                change = fn(old)
+                if recalled is not None:
+                    # the script checks it is still the stored record, and that the key
+                    # was not applied meanwhile (a replay then reads, below)
+                    raw: str | bytes = recalled[0]
+                    old = recalled[1]
+                else:
+                    got, seen = self._read(key, ikey)
+                    if got is None:
+                        raise UnknownSession(f"no session {session_id!r}")
+                    if seen is not None:
+                        assert idem is not None
+                        return replay_of(session_id, json.loads(seen), idem)
+                    raw, old = got, SessionRecord.from_json(got)
+                try:
+                    change = fn(old)
+                except Exception:
+                    if recalled is None:
+                        raise
+                    # judged on the unread record: judge again on the stored one (a
+                    # re-sent old fix is a replay there, not a conflict)
+                    recalled = None
+                    continue
                 new = bump(old, change.record)
                 done = Committed(session_id, new.revision, change.reply, record=new)
-                written = self._write(raw, new, change, idem, announce and announce(done))
+                text = new.to_json()
+                written = self._write(raw, new, change, idem, announce and announce(done), text)
                 if written == 1:
+                    self._remember(session_id, text, new, keys)
                     return done
                 if written == 0:
                     raise UnknownSession(f"no session {session_id!r}")
+                if recalled is not None:  # another replica writes this session too
+                    self._written_elsewhere(session_id)
+                recalled = None
                 continue  # another replica wrote first: re-read and re-apply (or replay)
             except self._redis_mod.RedisError as exc:
                 lost: Exception = exc
-            if new is not None and change is not None:  # did the commit land before it broke?
+            recalled = None  # after a broken connection: read what is stored
+            if new is not None and change is not None and not _never_sent(lost):
+                # did the commit land before it broke?
                 landed = self._landed(key, new, change, idem)
                 if isinstance(landed, Committed):
                     return landed
@@ -300,25 +384,25 @@ class RedisSessionStore:
         raise SessionConflict(f"session {session_id!r}: too many concurrent updates, retry")
 
     def _read(self, key: str, ikey: str | None) -> tuple[bytes | None, bytes | None]:
-        """The record and the key's stored reply, in one round trip."""
+        """The record and the key's stored reply, in one round trip (one ``MGET``: a
+        pipeline object costs redis-py more than the command)."""
         if ikey is None:
             return self.client.get(key), None  # type: ignore[return-value]
-        pipe = self.client.pipeline(transaction=False)
-        pipe.get(key)
-        pipe.get(ikey)
-        raw, seen = pipe.execute()
-        return raw, seen
+        raw, seen = self.client.mget(key, ikey)
+        return raw, seen  # type: ignore[return-value]
 
     def _write(
         self,
-        raw: bytes,
+        raw: str | bytes,
         new: SessionRecord,
         change: Change,
         idem: Idempotency | None,
         message: tuple[str, str] | None = None,
+        text: str | None = None,
     ) -> int:
-        """The record, its history entry and the key's reply, if the record is still
-        ``raw``, and ``message`` published (:data:`COMMIT`'s answer)."""
+        """The record (``text``: its JSON, if made already), its history entry and the
+        key's reply, if the record is still ``raw``, and ``message`` published
+        (:data:`COMMIT`'s answer)."""
         entry = stamped(change, new, idem)
         keep = entry is not None and self.history_length > 0
         compact = (",", ":")
@@ -327,7 +411,7 @@ class RedisSessionStore:
         )
         ikey = self._key(new.id) if idem is None else self._idem_key(new.id, idem.key)
         keys = (self._key(new.id), self._history_key(new.id), ikey)
-        args = (raw, new.to_json(), self.ttl_ms, json.dumps(entry, separators=compact) if keep else "",
+        args = (raw, new.to_json() if text is None else text, self.ttl_ms, json.dumps(entry, separators=compact) if keep else "",
                 self.history_length, reply, self._window_ms, *(message or ("", "")))  # fmt: skip
         # EVAL, not EVALSHA: Redis caches the compiled script by its digest, and a
         # restarted Redis (which forgot it) needs no NOSCRIPT round trip

@@ -497,3 +497,77 @@ def test_a_claimed_key_is_in_progress_until_released_or_its_lease_ends(redis_ser
     finally:
         for s in stores:
             s.close()
+
+
+@pytest.mark.redis
+def test_a_replica_updates_its_last_write_unread_and_reads_after_a_write_elsewhere(
+    redis_server,
+) -> None:
+    """A store computes the next update on the record it wrote last (no read) and the
+    compare-and-set guards it: a write by another replica in between makes it re-read
+    and re-apply on that one, and that session is read first from then on."""
+    from app.storage.sessions import Idempotency
+
+    prefix = f"t{uuid.uuid4().hex[:6]}:"
+    a, b = (RedisSessionStore(redis_server.url, prefix=prefix) for _ in range(2))
+    reads: list[str] = []
+    read = a._read
+    a._read = lambda key, ikey: reads.append(key) or read(key, ikey)  # type: ignore[method-assign]
+    r = _record()
+    a.create(r)
+    try:
+        calls: list[int] = []
+        assert a.commit(r.id, _bump_change(calls), Idempotency("k1", "d")).revision == 1
+        assert a.commit(r.id, _bump_change(calls), Idempotency("k2", "d")).revision == 2
+        assert len(reads) == 1 and calls == [0, 1]  # the second computed on its own write
+        assert b.commit(r.id, _bump_change(), Idempotency("k3", "d")).revision == 3
+        done = a.commit(r.id, _bump_change(calls), Idempotency("k4", "d"))
+        # computed on revision 2 (refused), then on B's revision 3 as read
+        assert (done.revision, done.reply, calls[2:]) == (4, {"n": 4}, [2, 3])
+        assert a.get(r.id).n_frames == 4 and len(reads) == 2
+        assert a.commit(r.id, _bump_change(calls), Idempotency("k5", "d")).revision == 5
+        assert len(reads) == 3  # written elsewhere once: read first from then on
+        assert [e["idempotency_key"] for e in b.history(r.id).entries] == [
+            "k1", "k2", "k3", "k4", "k5"]  # fmt: skip
+    finally:
+        a.close()
+        b.close()
+
+
+@pytest.mark.redis
+def test_a_resent_old_key_on_a_remembered_record_is_a_replay_not_a_conflict(
+    redis_server,
+) -> None:
+    """A re-send older than the keys remembered with the record is computed on that
+    record, where it fails (its timestamp is past); judged again on the stored record
+    it is the stored reply, and a re-sent recent key is answered without computing."""
+    from app.storage.redis_sessions import RECENT_KEYS
+    from app.storage.sessions import Change, Idempotency
+
+    s = RedisSessionStore(redis_server.url, prefix=f"t{uuid.uuid4().hex[:6]}:")
+    r = _record()
+    s.create(r)
+    calls: list[int] = []
+
+    def fix_at(t: int):
+        def change(old: SessionRecord) -> Change:
+            calls.append(old.revision)
+            if old.n_frames >= t:
+                raise SessionConflict(f"timestamp {t} is older than the session's last")
+            new = replace(old, n_frames=t)
+            return Change(new, {"t": t}, {"kind": "fix", "timestamp": float(t)})
+
+        return change
+
+    try:
+        n = RECENT_KEYS + 3
+        for t in range(1, n + 1):
+            assert s.commit(r.id, fix_at(t), Idempotency(f"k{t}", f"d{t}")).revision == t
+        first = s.commit(r.id, fix_at(1), Idempotency("k1", "d1"))
+        assert (first.revision, first.reply, first.replayed) == (1, {"t": 1}, True)
+        before = len(calls)
+        last = s.commit(r.id, fix_at(n), Idempotency(f"k{n}", f"d{n}"))
+        assert (last.revision, last.replayed, len(calls)) == (n, True, before)
+        assert s.get(r.id).revision == n
+    finally:
+        s.close()

@@ -181,6 +181,13 @@ def filter_state_to_dict(config: SpfConfig | GsfConfig, belief: Belief) -> dict[
 
 def filter_state_from_dict(d: dict[str, Any]) -> tuple[SpfConfig | GsfConfig, Belief]:
     """Inverse of ``filter_state_to_dict``; raises FilterStateError on a bad dict."""
+    kind, config, belief = filter_state_parts(d)
+    return (SpfConfig if kind == "spf" else GsfConfig).from_dict(config), belief
+
+
+def filter_state_parts(d: dict[str, Any]) -> tuple[str, dict[str, Any], Belief]:
+    """``filter_state_from_dict`` but the config left as stored: the filter ("spf" or
+    "gsf"), the config's dict and the belief, for a caller that keeps parsed configs."""
     kind = d.get("kind") if isinstance(d, dict) else None
     if kind not in ("spf_state", "gsf_state"):
         raise FilterStateError(f"not a filter state: kind={kind!r}")
@@ -188,8 +195,8 @@ def filter_state_from_dict(d: dict[str, Any]) -> tuple[SpfConfig | GsfConfig, Be
     if "config" not in d or "belief" not in d:
         raise FilterStateError(f"broken {kind}: needs 'config' and 'belief'")
     if kind == "spf_state":
-        return SpfConfig.from_dict(d["config"]), SpfBelief.from_dict(d["belief"])
-    return GsfConfig.from_dict(d["config"]), GsfBelief.from_dict(d["belief"])
+        return "spf", d["config"], SpfBelief.from_dict(d["belief"])
+    return "gsf", d["config"], GsfBelief.from_dict(d["belief"])
 
 
 def _header(kind: str) -> dict[str, Any]:
