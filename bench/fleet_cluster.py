@@ -43,13 +43,15 @@ http {{
     client_body_buffer_size 16m;  # bodies stay in memory: a retry to the other replica re-sends them
     # a session's requests go to one replica (hash of its id; other requests spread by
     # their request id), so the replica's last write of the session is the stored one and
-    # its update skips a read; a dead replica's sessions move to the other
+    # its update skips a read; a dead replica's sessions move to the other. Not
+    # ``consistent``: with two replicas it moves no fewer sessions, and the plain hash
+    # splits many sessions evenly (ketama's arcs need not)
     map $uri $credloc_route {{
         ~^/v1/sessions/(?<session>[^/]+) $session;
         default $request_id;
     }}
     upstream credloc {{
-        hash $credloc_route consistent;
+        hash $credloc_route;
         server 127.0.0.1:{port_a} max_fails=1 fail_timeout=2s;
         server 127.0.0.1:{port_b} max_fails=1 fail_timeout=2s;
         keepalive 64;
