@@ -1,11 +1,13 @@
 """Fixes per second through nginx to two ``credloc serve`` replicas on one Redis, driven
 by ``wrk`` (C, a few threads; it takes little of the cores it measures).
 
-Each wrk connection is one vehicle: its own session, API key and increasing
-timestamps, every fix with its own ``Idempotency-Key`` (the production path: key
-check, filter step, history entry, one Redis transaction). The sweep raises the number
-of connections; the figure is the highest rate whose p99 latency is at most
-``--p99-ms`` (50).
+Each wrk connection carries ``--vehicles`` vehicles in turn (a fleet shares the
+proxy's connections): each vehicle its own session and increasing timestamps, every
+fix with its own ``Idempotency-Key`` (the production path: key check, filter step,
+history entry, the compare-and-set script). nginx hashes a session to one replica, so
+many vehicles per connection keep the two replicas evenly loaded whatever the number
+of connections. The sweep raises the number of connections; the figure is the highest
+rate whose p99 latency is at most ``--p99-ms`` (50).
 
     .venv/bin/python bench/fix_throughput.py --map models/demo [--seconds 20] [--connections 2,4,8,16]
 
@@ -34,10 +36,11 @@ from fleet_cluster import Cluster  # noqa: E402
 
 LUA = """
 local sessions = {%s}
+local per = %d
 local n = 0
 function setup(thread)
   n = n + 1
-  thread:set("sid", sessions[n])
+  thread:set("first", (n - 1) * per)
   thread:set("who", n)
 end
 function init(args)
@@ -45,6 +48,8 @@ function init(args)
 end
 function request()
   k = k + 1
+  -- the connection's vehicles in turn: each one's timestamps increase
+  local sid = sessions[first + (k - 1) %% per + 1]
   local t = 1000 + k * 0.01
   local body = string.format('{"timestamp":%%.2f,"position":{"x":%%.2f,"y":0.0},' ..
     '"covariance":[[1.0,0.0],[0.0,1.0]],"heading":0.0}', t, k * 0.1)
@@ -93,15 +98,17 @@ def server_cpu_s(cluster: Cluster) -> dict[str, float]:
     return out
 
 
-def sweep(cluster: Cluster, connections: list[int], seconds: float, workdir: Path) -> list[dict]:
+def sweep(
+    cluster: Cluster, connections: list[int], seconds: float, vehicles: int, workdir: Path
+) -> list[dict]:
     rows = []
     for c in connections:
         with httpx.Client(base_url=cluster.url, timeout=30) as client:
             sids = [client.post("/v1/sessions", json={"vehicle_id": f"wrk-{c}-{i}"},
                                 headers={"X-API-Key": f"setup-{i}"}).json()["id"]
-                    for i in range(c)]  # fmt: skip
+                    for i in range(c * vehicles)]  # fmt: skip
         script = workdir / f"fixes-{c}.lua"
-        script.write_text(LUA % ",".join(f'"{s}"' for s in sids))
+        script.write_text(LUA % (",".join(f'"{s}"' for s in sids), vehicles))
         cpu0, wrk0 = server_cpu_s(cluster), resource.getrusage(resource.RUSAGE_CHILDREN)
         out = subprocess.run(
             ["wrk", "-t", str(c), "-c", str(c), "-d", f"{seconds:g}s", "--latency", "-s",
@@ -129,6 +136,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--connections", default="1,2,4,8,16")
     p.add_argument("--p99-ms", type=float, default=50.0)
+    p.add_argument("--vehicles", type=int, default=32, help="sessions per wrk connection")
     p.add_argument(
         "--torch-threads", type=int, default=None, help="per replica (default: the app's)"
     )
@@ -147,10 +155,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     cluster = Cluster(args.map, workdir, env=limits)
     cluster.start()
     try:
-        rows = sweep(cluster, [int(c) for c in args.connections.split(",")], args.seconds, workdir)
+        connections = [int(c) for c in args.connections.split(",")]
+        rows = sweep(cluster, connections, args.seconds, args.vehicles, workdir)
     finally:
         cluster.stop()
-    print(f"\nfixes through nginx -> 2 replicas -> redis, {args.seconds:g} s per step; "
+    print(f"\nfixes through nginx -> 2 replicas -> redis, {args.vehicles} vehicles per "
+          f"connection, {args.seconds:g} s per step; "
           f"load {os.getloadavg()[0]:.1f} at the end\n")  # fmt: skip
     print(
         "| connections | fixes/s | p50 ms | p99 ms | non-2xx | socket errors | CPU ms per fix: "
