@@ -203,3 +203,89 @@ def test_pair_offsets_are_each_pairs_median_and_scatter() -> None:
     means, covs = pair_offsets_of({"pair_offsets": list(rows.values())}, np.pi / 2)  # type: ignore[misc]
     assert means[1] == pytest.approx([-4.5, 0.5], abs=0.2)  # rotated into the map frame
     assert pair_offsets(recs, min_records=n + 1) == []
+
+
+# -- votes weighed by their chance of being at the right place -------------------------
+
+WRONG = 400.0 * np.eye(2)  # wrong places spread +-20 m
+
+
+def weak_vote(traversal: str, condition: str, xy: tuple[float, float], q: float) -> TraversalFix:
+    """A voter that verified with few inliers: its bin's wrong-place rate is ``q``."""
+    return TraversalFix(traversal, condition, np.asarray(xy, float), 25, TIGHT, q, WRONG)
+
+
+def test_one_vote_tens_of_metres_off_is_a_wrong_place_not_a_lane() -> None:
+    far = assess_support(WINNER, [weak_vote("sunny_1", "sunny", (2.0, 30.0), 0.2)],
+                         offsets=LANES)  # fmt: skip
+    lane = assess_support(WINNER, [weak_vote("sunny_1", "sunny", (0.1, -4.5), 0.2)],
+                          offsets=LANES)  # fmt: skip
+    # both disagree beyond the models; only the one a lane away is believed
+    assert not far.votes[0].agrees and not lane.votes[0].agrees
+    assert far.votes[0].right_place < 0.01 and far.status == SUPPORTED
+    assert lane.votes[0].right_place > 0.99 and lane.status == EXTRAPOLATED
+    assert far.evidence()["votes"][0]["right_place_probability"] < 0.01
+    # with no wrong-place rate the vote counts whole, as a plain majority
+    sure = TraversalFix("sunny_1", "sunny", np.array([2.0, 30.0]), 25, TIGHT)
+    assert assess_support(WINNER, [sure], offsets=LANES).status == EXTRAPOLATED
+    # a model file without the pair offsets: the bin's rate alone (0.8 at the right place)
+    prior = assess_support(WINNER, [weak_vote("sunny_1", "sunny", (2.0, 30.0), 0.2)])
+    assert prior.votes[0].right_place == pytest.approx(0.8) and prior.status == EXTRAPOLATED
+
+
+def test_majority_of_right_place_votes_by_enumeration() -> None:
+    from app.domain.error_model.support import SupportVote, majority_disagrees
+
+    def vote(agrees: bool, r: float) -> SupportVote:
+        return SupportVote("c", "t", 30, np.zeros(2), 0.0, agrees, TIGHT, r)
+
+    assert majority_disagrees([]) == 0.0
+    assert majority_disagrees([vote(False, 0.3)]) == pytest.approx(0.3)
+    # one disagreeing (0.9) and one agreeing (0.6): only the disagreeing one valid
+    assert majority_disagrees([vote(False, 0.9), vote(True, 0.6)]) == pytest.approx(0.9 * 0.4)
+    # two disagreeing: either valid one is a majority when the agreeing one is not valid
+    p = majority_disagrees([vote(False, 0.5), vote(False, 0.5), vote(True, 1.0)])
+    assert p == pytest.approx(0.25)
+
+
+def test_a_vote_widens_by_its_right_place_share() -> None:
+    lane = weak_vote("sunny_1", "sunny", (0.1, -4.5), 0.2)
+    half = TraversalFix("snow_1", "snow", np.array([0.2, -4.4]), 25, TIGHT, 0.0, None)
+    s = assess_support(WINNER, [lane, half], offsets=LANES)
+    assert s.widened_by == "votes"
+    w0, alts = alternatives(s)
+    r = s.votes[1].right_place  # sunny_1 (sorted by condition: snow, sunny)
+    assert [w for w, _, _ in alts] == pytest.approx([1 / (2 + r), r / (2 + r)])
+    assert w0 == pytest.approx(1.0 - (1 + r) / (2 + r))
+
+
+def test_a_fix_with_few_inliers_is_widened_toward_the_pairs_that_match_as_poorly() -> None:
+    from app.domain.error_model.support import pair_offset_weights
+
+    rng = np.random.default_rng(3)
+    n = 600
+    same = rng.normal(scale=0.3, size=(n, 2))  # same lane: many inliers
+    lane = np.array([0.0, 4.5]) + rng.normal(scale=0.5, size=(n, 2))  # across: 2-4x fewer
+    kpm = np.concatenate([rng.integers(200, 380, n), rng.integers(50, 180, n)])
+    text = lambda v: np.full(2 * n, v)  # noqa: E731
+    recs = ErrorRecords(kpm, np.concatenate([same, lane]), np.repeat(["a", "b"], n), text("q"),
+                        text("day"), text("day"), text("ok"))  # fmt: skip
+    data = {"pair_offsets": pair_offsets(recs)}
+    assert [r["pair"] for r in data["pair_offsets"]] == ["q->a", "q->b"]
+    w_low, w_high = pair_offset_weights(data, 90), pair_offset_weights(data, 300)
+    assert w_low is not None and w_high is not None
+    assert w_low[1] == pytest.approx(1.0) and w_high[0] == pytest.approx(1.0)
+    mid = pair_offset_weights(data, 190)  # between the two: both count
+    assert mid is not None and 0.2 < mid[0] < 0.8
+    # files from before the quantiles, or an n_kpm no pair has: every pair once
+    old = {"pair_offsets": [{k: v for k, v in r.items() if k != "n_kpm_quantiles"}
+                            for r in data["pair_offsets"]]}  # fmt: skip
+    assert pair_offset_weights(old, 90) is None and pair_offset_weights(data, 5000) is None
+    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+    weak = inlier_evidence(model.data, "same_condition", 90)
+    offsets = pair_offsets_of(data)
+    s = assess_support(WINNER, [], inliers=weak, offsets=offsets, offset_weights=w_low)
+    w0, alts = alternatives(s)
+    assert w0 == 0.0 and len(alts) == 1 and alts[0][1] == pytest.approx([0.0, 4.5], abs=0.1)
+    even = assess_support(WINNER, [], inliers=weak, offsets=offsets)
+    assert [w for w, _, _ in alternatives(even)[1]] == pytest.approx([0.5, 0.5])
