@@ -220,6 +220,12 @@ class Measurement:
     place, its error then ``N(0, wrong_place_cov)`` (map frame) instead of ``error``:
     the sigma-point filter weighs the fix by how much likelier the one than the other
     explains it (``filters/spf.py``). 0 (the default) takes ``error`` as the whole truth.
+
+    ``error_hypotheses`` (map frame, optional): an extrapolated fix's widened Gaussian
+    answer as the mixture it is (the winner's ``N(0, R)`` and the offsets to the
+    disagreeing fixes, ``error_model/support.py``), whose second moment ``error`` then
+    is. A sigma-point filter weighs the hypotheses by how well each explains the fix
+    instead of fusing one R as wide as their spread; None: ``error`` alone.
     """
 
     timestamp: float
@@ -231,6 +237,7 @@ class Measurement:
     heading: float | None = None
     wrong_place_prob: float = 0.0
     wrong_place_cov: FloatArray | None = None
+    error_hypotheses: GaussianMixture | None = None
 
     def __post_init__(self) -> None:
         p = _as_float(self.position, "position").reshape(-1)
@@ -240,6 +247,8 @@ class Measurement:
             raise ValueError("measurement error must be 2-D")
         if self.error_mixture is not None and self.error_mixture.dim != 2:
             raise ValueError("measurement error mixture must be 2-D")
+        if self.error_hypotheses is not None and self.error_hypotheses.dim != 2:
+            raise ValueError("measurement error hypotheses must be 2-D")
         if not np.isfinite(self.timestamp):
             raise ValueError("timestamp must be finite")
         rho = float(self.persistent_fraction)
@@ -279,12 +288,15 @@ class Measurement:
             return self
         keep = 1.0 - rho
         err = Gaussian(self.error.mean, keep * self.error.cov)
-        mix = self.error_mixture
+        mix, hyp = self.error_mixture, self.error_hypotheses
         if mix is not None:
             mix = GaussianMixture(mix.weights, mix.means, keep * mix.covs)
+        if hyp is not None:
+            hyp = GaussianMixture(hyp.weights, hyp.means, keep * hyp.covs)
         return Measurement(self.timestamp, self.position, err, mix, self.source,
                            heading=self.heading, wrong_place_prob=self.wrong_place_prob,
-                           wrong_place_cov=self.wrong_place_cov)  # fmt: skip
+                           wrong_place_cov=self.wrong_place_cov,
+                           error_hypotheses=hyp)  # fmt: skip
 
 
 def wrap_angle(a: npt.ArrayLike) -> Any:

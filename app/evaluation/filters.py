@@ -79,15 +79,18 @@ class FixNoise:
     persistent_fraction: float = 0.0
     wrong_place_prob: float = 0.0
     wrong_place_cov: npt.NDArray[np.float64] | None = None
+    hypotheses: GaussianMixture | None = None  # an extrapolated fix's widened Gaussian
 
     def measurement(self, run: QueryRun, i: int, gsf: bool) -> Measurement:
-        """Frame ``i``'s fix with this noise (the mixture only for a GSF)."""
+        """Frame ``i``'s fix with this noise (the mixture only for a GSF, the widened
+        Gaussian's hypotheses only for an SPF)."""
         return Measurement(float(run.timestamp[i]), run.fix_xy[i], self.error,
                            self.mixture if gsf else None,
                            persistent_fraction=self.persistent_fraction,
                            heading=float(run.match_heading[i]),
                            wrong_place_prob=self.wrong_place_prob,
-                           wrong_place_cov=self.wrong_place_cov)  # fmt: skip
+                           wrong_place_cov=self.wrong_place_cov,
+                           error_hypotheses=None if gsf else self.hypotheses)  # fmt: skip
 
 
 # frame index -> that frame's fix noise
@@ -327,10 +330,12 @@ def model_noise(
         u = model.predict(int(run.n_kpm[i]), float(run.match_heading[i]), kind=kind,
                           group=model.group_for(conditions[i]))  # fmt: skip
         s = (support or {}).get(i)
+        hypotheses = None
         if s is not None and s.extrapolated:
             u = widen_gaussian(u, s) if kind == "gaussian" else widen_gmm(u, s)
+            hypotheses = u.mixture if kind == "gaussian" else None
         return FixNoise(u.as_gaussian(), u.mixture, u.persistent_fraction if persistent else 0.0,
-                        u.wrong_place_prob, u.wrong_place_cov())  # fmt: skip
+                        u.wrong_place_prob, u.wrong_place_cov(), hypotheses)  # fmt: skip
 
     return noise
 

@@ -68,9 +68,12 @@ class Located:
         # narrower than the mixture's modes and left a GSF's posterior overconfident)
         rho = noise.persistent_fraction
         g = self.gaussian  # the chance of a wrong place (the SPF's two-component likelihood)
+        # an extrapolated fix's widened Gaussian as the hypotheses it is (an SPF weighs them)
+        widened = self.support is not None and self.support.extrapolated and kind != "gmm"
         return Measurement(timestamp, w.pose.xy, noise.as_gaussian(), mixture, source,
                            persistent_fraction=rho, wrong_place_prob=g.wrong_place_prob,
-                           wrong_place_cov=g.wrong_place_cov())  # fmt: skip
+                           wrong_place_cov=g.wrong_place_cov(),
+                           error_hypotheses=g.mixture if widened else None)  # fmt: skip
 
 
 class FixService:

@@ -57,6 +57,20 @@ class SpfConfig:
     what the platform can do: one fix hundreds of metres off can otherwise wrench it
     to 10-17 rad/s, a spin under which position no longer depends on it and no later
     fix corrects it. ``min_eigenvalue`` floors P.
+
+    ``heading_std`` (rad, None: not used, the paper's filter) makes the matched map
+    image's heading a measurement of the state's heading at every fix, beside its
+    position: a walker's heading after a right-angle turn is in the first fix of the
+    new leg, which a position fix ~2.5 m on says only weakly. The heading of an image at
+    a wrong place, or one a place across a turn, is wrong, so its likelihood is robust:
+    ``(1 - heading_outlier_prob) N(heading; theta, P + heading_std^2)`` plus
+    ``heading_outlier_prob`` uniform on the circle (``spf.heading_correction``).
+    ``yaw_rate_time_constant`` tau (s, None: constant turn rate) lets the yaw rate's
+    mean decay by ``exp(-dt / tau)`` over every prediction: without fixes the track
+    runs straight instead of spinning on a yaw rate no fix pins down.
+    ``speed_time_constant`` (s, None: constant speed) likewise lets the speed's mean
+    revert to ``prior.speed_mean`` (a walker's pace): fixes one place (2.5 m) apart
+    either way push the estimate off it, and a gap then coasts at the wrong pace.
     """
 
     noise: ProcessNoise = field(default_factory=ProcessNoise)
@@ -70,11 +84,21 @@ class SpfConfig:
     restart_max_ratio: float = 10.0
     max_yaw_rate: float | None = None
     min_eigenvalue: float = 1e-9
+    heading_std: float | None = None
+    heading_outlier_prob: float = 0.1
+    yaw_rate_time_constant: float | None = None
+    speed_time_constant: float | None = None
 
     def __post_init__(self) -> None:
         _check_positive(self, ("alpha", "min_eigenvalue", "restart_max_ratio"))
-        if self.max_yaw_rate is not None:
-            _check_positive(self, ("max_yaw_rate",))
+        for name in ("max_yaw_rate", "heading_std", "yaw_rate_time_constant",
+                     "speed_time_constant"):  # fmt: skip
+            if getattr(self, name) is not None:
+                _check_positive(self, (name,))
+        if not 0.0 < self.heading_outlier_prob < 1.0:
+            raise ValueError(
+                f"heading_outlier_prob must lie in (0, 1), got {self.heading_outlier_prob!r}"
+            )
         if not 0.0 < self.gate_level < 1.0:
             raise ValueError(f"gate_level must lie in (0, 1), got {self.gate_level!r}")
         k = self.restart_after
@@ -203,6 +227,9 @@ class ProductDefaults:
     gate_level: float = 0.99
     noise_scale: float = 1.0  # the preset's process-noise stds times this
     centre_mixture: bool = False  # a GSF session's GsfConfig.centre_mixture
+    heading_std: float | None = None  # SpfConfig.heading_std: the matched heading measured
+    yaw_rate_time_constant: float | None = None  # SpfConfig.yaw_rate_time_constant
+    speed_time_constant: float | None = None  # SpfConfig.speed_time_constant
 
 
 PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
@@ -226,9 +253,11 @@ def product_config(
     reject_outliers: bool | None = None,
     restart_after: int | None = None,
     noise_scale: float | None = None,
+    defaults: ProductDefaults | None = None,
 ) -> SpfConfig:
-    """The preset's SPF settings with its product defaults; a given value overrides."""
-    d = PRODUCT_DEFAULTS[preset]
+    """The preset's SPF settings with its product defaults (``defaults``, else
+    ``PRODUCT_DEFAULTS[preset]``); a given value overrides."""
+    d = PRODUCT_DEFAULTS[preset] if defaults is None else defaults
     base = FILTER_PRESETS[preset]
     return replace(
         base,
@@ -236,6 +265,9 @@ def product_config(
         gate_level=d.gate_level if gate_level is None else gate_level,
         reject_outliers=d.reject_outliers if reject_outliers is None else reject_outliers,
         restart_after=d.restart_after if restart_after is None else restart_after,
+        heading_std=d.heading_std,
+        yaw_rate_time_constant=d.yaw_rate_time_constant,
+        speed_time_constant=d.speed_time_constant,
     )
 
 

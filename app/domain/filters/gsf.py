@@ -84,7 +84,8 @@ class GaussianSumFilter:
         mix, bias = self._error_of(measurement)
         zs = measurement.position[None, :] - mix.means
         return self._update_bank(prior, zs, mix.covs, mix.weights, position_of,
-                                 measurement.source, bias, measurement)  # fmt: skip
+                                 measurement.source, bias, measurement,
+                                 measurement.heading)  # fmt: skip
 
     def _error_of(self, measurement: Measurement) -> tuple[GaussianMixture, FloatArray | None]:
         """The fix's white error mixture and the persistent covariance carried beside
@@ -112,10 +113,14 @@ class GaussianSumFilter:
         source: dict[str, Any],
         bias_cov: FloatArray | None,
         fix: Measurement | None,
+        heading: float | None = None,
     ) -> Update:
-        """The (mixand x component) update; ``fix`` None (odometry) never restarts."""
+        """The (mixand x component) update; ``fix`` None (odometry) never restarts. A
+        ``heading`` (the matched image's) corrects every pair with its robust likelihood
+        when ``SpfConfig.heading_std`` is set (``SigmaPointFilter.with_heading``)."""
         m = prior.mixture
-        pairs = [self.spf.correct(m.means[j], m.covs[j], zs, Rs, hx) for j in range(m.n_components)]
+        pairs = [self.spf.with_heading(self.spf.correct(m.means[j], m.covs[j], zs, Rs, hx), heading)
+                 for j in range(m.n_components)]  # fmt: skip
         means = np.concatenate([c.means for c in pairs])
         covs = np.concatenate([c.covs for c in pairs])
         ys = np.concatenate([c.innovations for c in pairs])  # (J * L, k), j-major

@@ -147,6 +147,9 @@ class SigmaPointFilter:
     ) -> None:
         self.config = config if config is not None else SpfConfig()
         c = self.config
+        if c.yaw_rate_time_constant is not None or c.speed_time_constant is not None:
+            transition = reverting_motion(transition, c.yaw_rate_time_constant,
+                                          c.speed_time_constant, c.prior.speed_mean)  # fmt: skip
         self._points = MerweScaledSigmaPoints(
             STATE_DIM, c.alpha, c.beta, c.kappa, sqrt_method=sigma_sqrt
         )
@@ -208,14 +211,80 @@ class SigmaPointFilter:
         z = white.position - white.error.mean
         x, P = prior.state.mean, prior.state.cov
         eps, R_wp = white.wrong_place_prob, white.wrong_place_cov
+        if white.error_hypotheses is not None:
+            c, p_wrong = self._hypotheses_update(x, P, white)
+            return self._record(prior, c, measurement.source, measurement.persistent_cov(),
+                                measurement, p_wrong)  # fmt: skip
         if eps <= 0.0 or R_wp is None:
-            c = self.correct(x, P, z[None], white.error.cov[None])
+            c = self.with_heading(self.correct(x, P, z[None], white.error.cov[None]),
+                                  measurement.heading)  # fmt: skip
             return self._record(prior, c, measurement.source, measurement.persistent_cov(),
                                 measurement)  # fmt: skip
         both = self.correct(x, P, np.stack([z, z]), np.stack([white.error.cov, R_wp]))
+        # at a wrong place the matched image's heading says nothing (uniform on the circle)
+        both = self.with_heading(both, measurement.heading, informative=np.array([True, False]))
         c, p_wrong = two_component_posterior(both, eps)
         return self._record(prior, c, measurement.source, measurement.persistent_cov(),
                             measurement, p_wrong)  # fmt: skip
+
+    def _hypotheses_update(self, x: FloatArray, P: FloatArray,
+                           white: Measurement) -> tuple[Correction, float]:  # fmt: skip
+        """The update against an extrapolated fix's hypotheses (``error_hypotheses``:
+        components ``(gamma_k, mu_k, C_k)``) and, with ``eps`` > 0, the wrong place:
+        each corrects the prior with ``z = position - mu_k`` and ``C_k``, the corrections
+        are weighted by ``gamma_k (1 - eps) N(y_k; 0, S_k)`` (the wrong place by
+        ``eps N(y; 0, S_wp)``) and moment-matched: the PDA update of a mixture
+        likelihood, which the two-component one is with a single hypothesis. The
+        innovation and NIS reported (what the gate tests) are the second-moment R's."""
+        hyp = white.error_hypotheses
+        assert hyp is not None
+        eps, R_wp = white.wrong_place_prob, white.wrong_place_cov
+        wrong = eps > 0.0 and R_wp is not None
+        zs = white.position[None, :] - hyp.means
+        Rs = hyp.covs
+        log_prior = np.log(hyp.weights) + (math.log1p(-eps) if wrong else 0.0)
+        if wrong:
+            assert R_wp is not None
+            zs, Rs = np.vstack([zs, white.position]), np.concatenate([Rs, R_wp[None]])
+            log_prior = np.append(log_prior, math.log(eps))
+        rows = self.correct(x, P, zs, Rs)
+        informative = np.ones(len(zs), bool)
+        informative[-1] = not wrong
+        rows = self.with_heading(rows, white.heading, informative)
+        log_w = log_prior + rows.log_likelihood
+        top = float(np.max(log_w))
+        log_evidence = top + float(np.log(np.sum(np.exp(log_w - top))))
+        w = np.exp(log_w - log_evidence)
+        xm, Pm = moment_match(w, rows.means, rows.covs, state_residual, state_mean)
+        z = white.position - white.error.mean
+        second = self.correct(x, P, z[None], white.error.cov[None])
+        c = Correction(xm[None], condition_covariance(Pm, self.config.min_eigenvalue)[None],
+                       second.innovations, second.S, second.nis, np.array([log_evidence]))  # fmt: skip
+        return c, float(w[-1]) if wrong else 0.0
+
+    def with_heading(
+        self, c: Correction, heading: float | None, informative: FloatArray | None = None
+    ) -> Correction:
+        """Each row of ``c`` further corrected by the matched image's ``heading`` when
+        ``config.heading_std`` is set (:func:`heading_correction`); a row not
+        ``informative`` (a wrong-place hypothesis) only gains the uniform density
+        ``1 / 2 pi``. Innovations, S and NIS stay the position's (what the gate tests)."""
+        cfg = self.config
+        if cfg.heading_std is None or heading is None:
+            return c
+        means, covs, loglik = c.means.copy(), c.covs.copy(), c.log_likelihood.copy()
+        for i in range(len(means)):
+            if informative is not None and not informative[i]:
+                loglik[i] += -math.log(2.0 * math.pi)
+                continue
+            means[i], covs[i], dl = heading_correction(
+                means[i], covs[i], heading, cfg.heading_std**2, cfg.heading_outlier_prob
+            )
+            covs[i] = condition_covariance(covs[i], cfg.min_eigenvalue)
+            loglik[i] += dl
+        if cfg.max_yaw_rate is not None:
+            means[:, YAW_RATE] = np.clip(means[:, YAW_RATE], -cfg.max_yaw_rate, cfg.max_yaw_rate)
+        return Correction(means, covs, c.innovations, c.S, c.nis, loglik)
 
     def update_odometry(self, belief: SpfBelief, odometry: Odometry) -> Update:
         """Predict to the reading's time, then correct with measured speed / yaw rate."""
@@ -340,6 +409,53 @@ class SigmaPointFilter:
             means[:, YAW_RATE] = np.clip(means[:, YAW_RATE], -bound, bound)
         nis, log_likelihood = innovation_stats(ys, Ss)
         return Correction(means, covs, ys, Ss, nis, log_likelihood)
+
+
+def heading_correction(
+    x: FloatArray, P: FloatArray, heading: float, var: float, outlier_prob: float
+) -> tuple[FloatArray, FloatArray, float]:
+    """(x, P) corrected by a measured heading with the robust likelihood
+    ``(1 - e) N(wrap(heading - theta); 0, P_tt + var) + e / (2 pi)``.
+
+    The heading is a state component, so its Kalman update is linear and exact
+    (innovation wrapped): ``K = P[:, theta] / S``, ``x + K y``, ``P - K K^T S``. The
+    posterior is the moment match of that update (weight ``(1 - e) N(y; 0, S)``) and
+    the prior (weight ``e / 2 pi``), the exact mixture posterior's mean and covariance.
+    Returns x (5,), P (5, 5) and the log of the heading's likelihood.
+    """
+    y = float(wrap_angle(heading - x[HEADING]))
+    S = float(P[HEADING, HEADING]) + var
+    K = P[:, HEADING] / S
+    x_upd = state_add(x, K * y)
+    P_upd = P - np.outer(K, K) * S
+    log_in = math.log1p(-outlier_prob) - 0.5 * (y * y / S + math.log(2.0 * math.pi * S))
+    log_out = math.log(outlier_prob) - math.log(2.0 * math.pi)
+    top = max(log_in, log_out)
+    log_lik = top + math.log(math.exp(log_in - top) + math.exp(log_out - top))
+    w = np.array([math.exp(log_in - log_lik), math.exp(log_out - log_lik)])
+    xm, Pm = moment_match(w, np.stack([x_upd, x]), np.stack([P_upd, P]), state_residual,
+                          state_mean)  # fmt: skip
+    return xm, Pm, log_lik
+
+
+def reverting_motion(
+    transition: Transition, yaw_tau: float | None, speed_tau: float | None, speed_mean: float
+) -> Transition:
+    """``transition`` followed by the yaw rate's decay to 0 (``exp(-dt / yaw_tau)``) and
+    the speed's to ``speed_mean`` (``exp(-dt / speed_tau)``); None leaves either as it is
+    (``SpfConfig``): a turn rate or speed no fix renews fades to what the platform
+    typically does, so a coasting track runs straight at its usual pace."""
+
+    def fx(states: FloatArray, dt: float) -> FloatArray:
+        out = transition(states, dt)
+        if yaw_tau is not None:
+            out[..., YAW_RATE] *= math.exp(-abs(dt) / yaw_tau)
+        if speed_tau is not None:
+            a = math.exp(-abs(dt) / speed_tau)
+            out[..., SPEED] = speed_mean + a * (out[..., SPEED] - speed_mean)
+        return out
+
+    return fx
 
 
 def two_component_posterior(both: Correction, eps: float) -> tuple[Correction, float]:
