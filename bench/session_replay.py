@@ -11,7 +11,10 @@ the posterior's 95 % ellipse.
 
     .venv/bin/python bench/session_replay.py --map /work/data/demo
         [--queries q_sunny,q_night] [--n 200] [--from 51] [--filters spf,gsf] [--json OUT]
-        [--tracks DIR]
+        [--tracks DIR] [--jobs N]
+
+``--jobs`` replays up to N sessions at once (each session's frames stay in time order;
+the server localizes their frames concurrently).
 
 ``--tracks`` writes each session's per-frame arrays (posterior mean, fix, truth,
 inside the 95 % ellipse, support flag) to DIR/<query>_<filter>.npz for diagnosis.
@@ -24,6 +27,7 @@ import json
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -43,9 +47,9 @@ def replay(url: str, bundle: Any, query: str, kind: str, n: int) -> dict[str, np
     table = bundle.table(query)
     n = min(n, len(table))
     with httpx.Client(base_url=url, timeout=120) as c:
-        sid = c.post("/v1/sessions", json={"vehicle_id": f"replay-{query}", "filter": kind}).json()[
-            "id"
-        ]
+        sid = c.post(
+            "/v1/sessions", json={"vehicle_id": f"replay-{query}-{kind}", "filter": kind}
+        ).json()["id"]
         mean = np.full((n, 2), np.nan)
         fix = np.full((n, 2), np.nan)
         inside95 = np.zeros(n, bool)
@@ -97,6 +101,7 @@ def main() -> None:
     ap.add_argument("--from", dest="start", type=int, default=51)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--tracks", type=Path, help="directory for per-frame .npz tracks")
+    ap.add_argument("--jobs", type=int, default=1, help="sessions replayed at once")
     args = ap.parse_args()
     bundle = open_bundle(args.map)
     port = free_port()
@@ -107,14 +112,20 @@ def main() -> None:
     results: dict[str, Any] = {}
     try:
         wait_ready(url)
-        for q in args.queries.split(","):
-            for kind in args.filters.split(","):
-                track = replay(url, bundle, q, kind, args.n)
-                results[f"{q}|{kind}"] = scored(track, args.start)
-                if args.tracks:
-                    args.tracks.mkdir(parents=True, exist_ok=True)
-                    np.savez(args.tracks / f"{q}_{kind}.npz", **track)
-                print(f"done {q} {kind}", flush=True)
+        pairs = [(q, kind) for q in args.queries.split(",") for kind in args.filters.split(",")]
+
+        def one(pair: tuple[str, str]) -> dict[str, Any]:
+            q, kind = pair
+            track = replay(url, bundle, q, kind, args.n)
+            if args.tracks:
+                args.tracks.mkdir(parents=True, exist_ok=True)
+                np.savez(args.tracks / f"{q}_{kind}.npz", **track)
+            print(f"done {q} {kind}", flush=True)
+            return scored(track, args.start)
+
+        with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+            for (q, kind), r in zip(pairs, pool.map(one, pairs), strict=True):
+                results[f"{q}|{kind}"] = r
     finally:
         proc.terminate()
         proc.wait(timeout=30)

@@ -505,7 +505,9 @@ def _settings_of(cfg: SpfConfig, preset: str) -> dict[str, Any]:
     return {"mode": "product", "preset": preset, "gate_level": cfg.gate_level,
             "reject_outliers": cfg.reject_outliers, "restart_after": cfg.restart_after,
             "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale,
-            "gsf_centre_mixture": PRODUCT_DEFAULTS[preset].centre_mixture}  # fmt: skip
+            "gsf_centre_mixture": PRODUCT_DEFAULTS[preset].centre_mixture,
+            "heading_std": cfg.heading_std, "yaw_rate_time_constant": cfg.yaw_rate_time_constant,
+            "speed_time_constant": cfg.speed_time_constant}  # fmt: skip
 
 
 def _measurement_stats(run: QueryRun, scored: npt.NDArray[np.bool_]) -> dict[str, Any]:

@@ -122,7 +122,9 @@ def _product(preset: str) -> dict[str, object]:
     return {"gate_level": c.gate_level, "reject_outliers": c.reject_outliers,
             "restart_after": c.restart_after,
             "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale,
-            "gsf_centre_mixture": PRODUCT_DEFAULTS[preset].centre_mixture}  # fmt: skip
+            "gsf_centre_mixture": PRODUCT_DEFAULTS[preset].centre_mixture,
+            "heading_std": c.heading_std, "yaw_rate_time_constant": c.yaw_rate_time_constant,
+            "speed_time_constant": c.speed_time_constant}  # fmt: skip
 
 
 def test_evaluate_filters_paper_mode_fuses_every_fix(tiny: Path) -> None:

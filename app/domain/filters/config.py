@@ -237,12 +237,29 @@ PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
     # traversals (the demo map: 3.3-4.7 m), which a new vehicle need not have; the
     # paper crop's folds do not separate the two (<= 0.014 m; docs/filters.md,
     # "Centred mixtures: which presets")
-    "car": ProductDefaults(reject_outliers=False, restart_after=RESTART_AFTER, centre_mixture=True),
+    # heading_std, yaw_rate_time_constant: the simulated paper crop's three car folds
+    # (bench/motion_cue_cv.py; two of three chose the heading, all three the decay and
+    # the SPF's hypotheses for widened fixes; docs/filters.md, "Motion cues")
+    "car": ProductDefaults(
+        reject_outliers=False,
+        restart_after=RESTART_AFTER,
+        centre_mixture=True,
+        heading_std=0.3,
+        yaw_rate_time_constant=3.0,
+    ),  # fmt: skip
     # Gardens Point, each traversal held out, chosen on the other two (docs/filters.md,
-    # "Product defaults"): every fold chose noise x4 and no gate for Gaussian+SPF; one
-    # of three chose the centred mixture for GMM+GSF
+    # "Product defaults", "Motion cues"): no gate for Gaussian+SPF in every fold; the
+    # motion cues (bench/motion_cue_cv.py): every fold chose the yaw decay 3 s, the speed
+    # to the preset's pace in 3 s and the SPF's hypotheses for widened fixes; the heading
+    # and noise scale split (0.3 x4, 0.6 x2, 0.3 x2): the lowest score over all three
+    # folds is heading 0.6 rad (the prior's spread) with noise x2. Centring: one of three
     "pedestrian": ProductDefaults(
-        reject_outliers=False, restart_after=RESTART_AFTER, noise_scale=4.0
+        reject_outliers=False,
+        restart_after=RESTART_AFTER,
+        noise_scale=2.0,
+        heading_std=0.6,
+        yaw_rate_time_constant=3.0,
+        speed_time_constant=3.0,
     ),
 }
 
