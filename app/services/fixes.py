@@ -24,6 +24,7 @@ from app.domain.error_model.support import (
     TraversalFix,
     assess_support,
     inlier_evidence,
+    pair_offset_weights,
     pair_offsets_of,
     widen_gaussian,
     widen_gmm,
@@ -179,14 +180,16 @@ def fix_support(
     def as_fix(c: VerifiedCandidate) -> TraversalFix:
         u = models.predict(c.traversal, c.n_kpm, c.pose.heading, condition, "gaussian")
         return TraversalFix(c.traversal, conditions.get(c.traversal, ""), c.pose.xy, c.n_kpm,
-                            u.covariance)  # fmt: skip
+                            u.covariance, u.wrong_place_prob, u.wrong_place_cov())  # fmt: skip
 
     w = result.winner
     others = [as_fix(c) for t, c in best.items() if t != w.traversal]
     wm = models.models[w.traversal]
     inliers = inlier_evidence(wm.data, wm.group_for(condition), w.n_kpm)
     offsets = pair_offsets_of(wm.data, w.pose.heading)  # into the map frame, like xy
-    return assess_support(as_fix(w), others, inliers=inliers, offsets=offsets)
+    weights = pair_offset_weights(wm.data, w.n_kpm)
+    return assess_support(as_fix(w), others, inliers=inliers, offsets=offsets,
+                          offset_weights=weights)  # fmt: skip
 
 
 def withheld(loc: Located) -> Located:

@@ -14,16 +14,25 @@ the query's lane: they disagree with the winner by more than the models allow.
 covariances, ``m2 = d^T (C_w + C_b)^-1 d`` (both errors about the query's true
 position, taken independent, which over-states the spread of d: they share the query's
 own misalignment). A vote *disagrees* when m2 exceeds the chi-square quantile of
-``level`` (2 dof). The fix is ``extrapolated`` when more condition votes disagree than
-agree, else ``supported``; no vote (one condition verified) is ``supported`` with that
-said in the evidence. No ground truth is used.
+``level`` (2 dof). A voter's fix can itself be a wrong place: at night the only vote is
+often a day or snow traversal verified with 24-40 inliers, tens to hundreds of metres
+off, and one such vote was a majority of one (fleet bundle: 11-14 % of three night
+drives flagged by it, widened to 120-138 m). So each vote counts by the probability
+that its fix is at the right place (:func:`right_place_probability`): the prior is its
+n_kpm bin's wrong-place rate (``Uncertainty.wrong_place_prob``), the likelihoods are
+its offset under the map's between-pair offsets (a lane or a misalignment away, or
+agreeing) and under the wrong-place spread. The fix is ``extrapolated`` when it is more
+likely than not that more of the right-place votes disagree than agree
+(:func:`majority_disagrees`; with every vote sure, the plain majority), else
+``supported``; no vote (one condition verified) is ``supported`` with that said in the
+evidence. No ground truth is used, and nothing is tuned: 1/2 is "more likely than not".
 
 **Widening** (:func:`widen_gaussian`, :func:`widen_gmm`). An extrapolated fix's error
 is, with the evidence at hand, either the winner's model (the winner is right) or the
-offset to a disagreeing condition's fix (that condition is right). Each condition vote
-and the winner count once: the winner keeps weight 1 - k / (n + 1) for k disagreeing
-of n votes, each disagreeing fix gets 1 / (n + 1), a component at error -d with that
-fix's model covariance. No factor is tuned: the weights are vote counts and the
+offset to a disagreeing condition's fix (that condition is right). The winner counts
+once and each vote by its right-place probability r: with N = 1 + sum r over the n
+votes, each disagreeing fix gets r / N, a component at error -d with that fix's model
+covariance, and the winner the rest (all votes sure: 1 / (n + 1) each). No factor is tuned: the weights are vote counts and the
 spread is the observed disagreement. A supported fix is returned unchanged.
 
 **Second cue: the winner's inliers against its cell's own records** (:class:`InlierEvidence`).
@@ -45,12 +54,17 @@ kind), and a cell with fewer than :data:`MIN_EVIDENCE_RECORDS` own fixes is not 
 evidence behind it, so its share of the widening goes to the map's **between-pair offsets**
 (``data["pair_offsets"]``: every (query, database) traversal pair of the map's records,
 its median error and its scatter about it; same-kind pairs near zero, cross-lane ones
-metres out and more scattered): each pair counts once (no weight chosen); disagreeing
-votes, when there are any, keep their shares as above.
+metres out and more scattered), each pair by how much the fix is like it by its inliers
+(:func:`pair_offset_weights`: the density of the fix's n_kpm under the pair's own n_kpm
+distribution, stored as quantiles; a fix with too few inliers for its cell's kind is
+like the pairs that match that poorly, mostly across a lane, not the same-kind pairs
+near zero; with no quantiles stored each pair counts once); disagreeing votes, when
+there are any, keep their shares as above.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -70,9 +84,9 @@ SUPPORTED, EXTRAPOLATED = "supported", "extrapolated"
 SUPPORT_STATUSES = (SUPPORTED, EXTRAPOLATED)
 DEFAULT_SUPPORT_LEVEL = 0.997  # the grid's top level: "beyond what the models allow"
 #: the inlier cue's false-flag rate where the map has the fix's kind (module doc). 0.05:
-#: half the 10 % the flag may cost there; on the fleet bundle's night_2 fold 0.01-0.10
-#: flag 99.0-100 % and 0.02 adds no flag on the 15 held-out drives. The
-#: leave-one-fold-out choice is ``bench/support_flag.py --alphas`` (not run to the end yet)
+#: half the 10 % the flag may cost there, set in advance. The leave-one-fold-out choice
+#: (``bench/support_flag.py --alphas``, docs/error_models.md) picks 0.1 in 8 of 9 folds,
+#: which flags up to 20.7 % of a fleet drive the folds do not see (0.05: <= 9.0 %)
 DEFAULT_INLIER_ALPHA = 0.05
 MIN_EVIDENCE_RECORDS = 50  # own fixes a cell needs before the inlier cue judges by it
 EVIDENCE_QUANTILES = 101  # n_kpm quantiles stored per cell (0, 1, ..., 100 %)
@@ -162,6 +176,29 @@ def pair_offsets_of(
     return means, covs
 
 
+def pair_offset_weights(data: Mapping[str, Any], n_kpm: int) -> FloatArray | None:
+    """How much each of the map's pairs (``data["pair_offsets"]``, same order) is like a
+    fix of ``n_kpm`` inliers: its density at n_kpm under the pair's own n_kpm
+    distribution (piecewise-linear CDF through its stored quantiles, taken over
+    +-max(2, n_kpm / 10) inliers), normalised; each pair counts once a priori. A fix
+    with few inliers for its cell is like the pairs that match as poorly (another lane
+    or condition), not like the cell's own kind. None: no quantiles stored (a file from
+    before them) or no pair has mass there (the caller counts every pair once)."""
+    rows = data.get("pair_offsets")
+    if not rows or any("n_kpm_quantiles" not in r for r in rows):
+        return None
+    h = max(2.0, 0.1 * float(n_kpm))
+    dens = []
+    for r in rows:
+        q = np.asarray(r["n_kpm_quantiles"], float)
+        q = q + 1e-9 * np.arange(q.size)  # ties (integer counts): strictly increasing
+        probs = np.linspace(0.0, 1.0, q.size)
+        f = np.interp([n_kpm - h, n_kpm + h], q, probs, left=0.0, right=1.0)
+        dens.append(float(f[1] - f[0]) / (2.0 * h))
+    w = np.asarray(dens)
+    return w / w.sum() if w.sum() > 0.0 else None
+
+
 @dataclass(frozen=True, slots=True)
 class TraversalFix:
     """One traversal's best verified fix for the query, with its model's covariance.
@@ -174,11 +211,17 @@ class TraversalFix:
     xy: FloatArray
     n_kpm: int
     covariance: FloatArray
+    # the model's chance that a fix of this n_kpm is a wrong place, and such errors'
+    # covariance (``Uncertainty.wrong_place_prob`` / ``wrong_place_cov``); 0 / None: none
+    wrong_place_prob: float = 0.0
+    wrong_place_cov: FloatArray | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class SupportVote:
-    """One condition's best fix against the winner: offset (2,) map frame, m2, agrees."""
+    """One condition's best fix against the winner: offset (2,) map frame, m2, agrees;
+    ``right_place`` the probability that the voter's fix is at the right place
+    (:func:`right_place_probability`), 1 when its model knows no wrong places."""
 
     condition: str
     traversal: str
@@ -187,6 +230,7 @@ class SupportVote:
     mahalanobis2: float
     agrees: bool
     covariance: FloatArray
+    right_place: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -197,6 +241,7 @@ class SupportVote:
             "distance_m": float(np.hypot(*self.offset)),
             "mahalanobis2": float(self.mahalanobis2),
             "agrees": bool(self.agrees),
+            "right_place_probability": float(self.right_place),
         }
 
 
@@ -211,12 +256,19 @@ class Support:
     inliers: InlierEvidence | None = None
     # the map's between-pair offsets (means (P, 2), covariances (P, 2, 2)), answer's frame
     offsets: tuple[FloatArray, FloatArray] | None = None
+    # (P,) how much the winner is like each pair by its inliers (pair_offset_weights)
+    offset_weights: FloatArray | None = None
+
+    @property
+    def disagree_probability(self) -> float:
+        """P(more of the right-place votes disagree with the winner than agree)."""
+        return majority_disagrees(self.votes)
 
     @property
     def votes_disagree(self) -> bool:
-        """More of the other conditions' best fixes disagree with the winner than agree."""
-        k = len(self.disagreeing)
-        return k > len(self.votes) - k
+        """More likely than not, more of the other conditions' right-place best fixes
+        disagree with the winner than agree (all at the right place: a plain majority)."""
+        return self.disagree_probability > 0.5
 
     @property
     def extrapolated(self) -> bool:
@@ -233,7 +285,8 @@ class Support:
         else:
             why = (
                 f"{k} of {n} other conditions' best fixes disagree with the winner "
-                f"({self.winner}) beyond the models' {self.level:g} region"
+                f"({self.winner}) beyond the models' {self.level:g} region (probability "
+                f"{self.disagree_probability:.2f} that most right-place ones do)"
             )
         e = self.inliers
         if e is not None and e.judged:
@@ -247,6 +300,7 @@ class Support:
             "votes": [v.to_dict() for v in self.votes],
             "disagreeing": k,
             "voting_conditions": n,
+            "disagree_probability": float(self.disagree_probability),
             "inliers": None if e is None else e.to_dict(),
             "widened_by": self.widened_by,
             "summary": why,
@@ -267,12 +321,64 @@ class Support:
         return "+".join(parts) or None
 
 
+def _gauss_pdf(d: FloatArray, mean: FloatArray, cov: FloatArray) -> float:
+    x = np.asarray(d, float) - np.asarray(mean, float)
+    c = np.asarray(cov, float)
+    return float(np.exp(-0.5 * x @ np.linalg.solve(c, x)) / (2 * np.pi * np.sqrt(np.linalg.det(c))))
+
+
+def right_place_probability(
+    vote: TraversalFix,
+    winner: TraversalFix,
+    d: FloatArray,
+    offsets: tuple[FloatArray, FloatArray] | None,
+) -> float:
+    """P(the voter's fix is at the right place | its offset ``d`` from the winner).
+
+    Prior: its own bin's wrong-place rate ``q`` (``vote.wrong_place_prob``). At the
+    right place, d = e_vote - e_winner with e_vote ~ N(0, C_vote) and the winner's error
+    one of the map's between-pair offsets (``offsets``: each pair once, the same-kind
+    ones near 0, so this also covers agreement). At a wrong place, d ~ N(0, wrong-place
+    covariance + C_w). Bayes' rule; no parameter. A model file without the offsets
+    leaves the prior, 1 - q."""
+    q = float(vote.wrong_place_prob)
+    if q <= 0.0 or vote.wrong_place_cov is None:
+        return 1.0
+    if offsets is None or not len(offsets[0]):
+        return 1.0 - q
+    cv, cw = np.asarray(vote.covariance, float), np.asarray(winner.covariance, float)
+    means, covs = offsets
+    right = float(np.mean([_gauss_pdf(d, -m, cv + c) for m, c in zip(means, covs, strict=True)]))
+    wrong = _gauss_pdf(d, np.zeros(2), np.asarray(vote.wrong_place_cov, float) + cw)
+    num = (1.0 - q) * right
+    den = num + q * wrong
+    return float(num / den) if den > 0.0 else 1.0 - q
+
+
+def majority_disagrees(votes: Sequence[SupportVote]) -> float:
+    """P(more of the right-place votes disagree than agree), each vote at the right
+    place independently with its ``right_place`` probability (no right-place vote: no
+    majority). With every vote at the right place: 1 or 0, the plain majority."""
+    total = 0.0
+    for valid in itertools.product((False, True), repeat=len(votes)):
+        p, k_dis, k_agree = 1.0, 0, 0
+        for v, ok in zip(votes, valid, strict=True):
+            p *= v.right_place if ok else 1.0 - v.right_place
+            if ok:
+                k_dis += not v.agrees
+                k_agree += v.agrees
+        if k_dis > k_agree:
+            total += p
+    return total
+
+
 def assess_support(
     winner: TraversalFix,
     others: Sequence[TraversalFix],
     level: float = DEFAULT_SUPPORT_LEVEL,
     inliers: InlierEvidence | None = None,
     offsets: tuple[FloatArray, FloatArray] | None = None,
+    offset_weights: FloatArray | None = None,
 ) -> Support:
     """:class:`Support` of ``winner`` from the other traversals' best fixes and, when
     given, the inlier cue and the map's between-pair offsets in the frame of ``xy``
@@ -290,12 +396,12 @@ def assess_support(
         d = np.asarray(f.xy, float) - np.asarray(winner.xy, float)
         cov = np.asarray(winner.covariance, float) + np.asarray(f.covariance, float)
         m2 = float(d @ np.linalg.solve(cov, d))
+        r = right_place_probability(f, winner, d, offsets)
         votes.append(SupportVote(c, f.traversal, int(f.n_kpm), d, m2, bool(m2 <= limit),
-                                 np.asarray(f.covariance, float)))  # fmt: skip
-    k = sum(not v.agrees for v in votes)
+                                 np.asarray(f.covariance, float), r))  # fmt: skip
     below = inliers is not None and inliers.below and offsets is not None and len(offsets[0]) > 0
-    status = EXTRAPOLATED if k > len(votes) - k or below else SUPPORTED
-    return Support(status, tuple(votes), level, winner.traversal, inliers, offsets)
+    status = EXTRAPOLATED if majority_disagrees(votes) > 0.5 or below else SUPPORTED
+    return Support(status, tuple(votes), level, winner.traversal, inliers, offsets, offset_weights)
 
 
 def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray, FloatArray]]]:
@@ -303,14 +409,18 @@ def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray,
     by = (support.widened_by or "").split("+")
     w0: float = 1.0
     alts: list[tuple[float, FloatArray, FloatArray]] = []
-    if "votes" in by:  # each vote and the winner count once
-        n, dis = len(support.votes), support.disagreeing
-        share = 1.0 / (n + 1)
-        w0, alts = 1.0 - share * len(dis), [(share, -v.offset, v.covariance) for v in dis]
+    if "votes" in by:  # the winner and each vote count once, a vote by its right-place chance
+        dis = support.disagreeing
+        n_eff = 1.0 + sum(v.right_place for v in support.votes)
+        alts = [(v.right_place / n_eff, -v.offset, v.covariance) for v in dis]
+        w0 = 1.0 - sum(w for w, _, _ in alts)
     if "pair_offsets" in by:  # the winner's cell has no evidence: its share goes to the map's pairs
         assert support.offsets is not None
         means, covs = support.offsets
-        alts += [(w0 / len(means), m, c) for m, c in zip(means, covs, strict=True)]
+        pw = support.offset_weights
+        if pw is None or len(pw) != len(means):
+            pw = np.full(len(means), 1.0 / len(means))
+        alts += [(w0 * float(p), m, c) for p, m, c in zip(pw, means, covs, strict=True) if p > 0]
         w0 = 0.0
     return w0, alts
 
