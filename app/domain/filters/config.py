@@ -249,10 +249,10 @@ PRODUCT_DEFAULTS: dict[str, ProductDefaults] = {
     ),  # fmt: skip
     # Gardens Point, each traversal held out, chosen on the other two (docs/filters.md,
     # "Product defaults", "Motion cues"): no gate for Gaussian+SPF in every fold; the
-    # motion cues (bench/motion_cue_cv.py): every fold chose the yaw decay 3 s, the speed
-    # to the preset's pace in 3 s and the SPF's hypotheses for widened fixes; the heading
-    # and noise scale split (0.3 x4, 0.6 x2, 0.3 x2): the lowest score over all three
-    # folds is heading 0.6 rad (the prior's spread) with noise x2. Centring: one of three
+    # motion cues (bench/motion_cue_cv.py): two folds of three chose heading 0.6 rad (the
+    # prior's spread), yaw decay 3 s, speed to the preset's pace in 3 s, noise x2, the
+    # lowest score over all three; the SPF's hypotheses for widened fixes are within
+    # 0.03 m of one R here (the car folds chose them). Centring: one of three
     "pedestrian": ProductDefaults(
         reject_outliers=False,
         restart_after=RESTART_AFTER,
