@@ -28,6 +28,7 @@ from app.domain.filters.reduction import moment_match, prune, reduce_mixture
 from app.domain.filters.spf import (
     MeasurementFn,
     SigmaPointFilter,
+    log_sum_exp,
     restart_heading,
     start_heading,
     time_step,
@@ -128,9 +129,9 @@ class GaussianSumFilter:
         with np.errstate(divide="ignore"):
             log_prior = (np.log(m.weights)[:, None] + np.log(gammas)[None, :]).reshape(-1)
         log_lik = np.concatenate([c.log_likelihood for c in pairs])
-        log_evidence = _log_sum_exp(log_prior + log_lik)  # reported untempered
+        log_evidence = log_sum_exp(log_prior + log_lik)  # reported untempered
         log_w = log_prior + self._evidence_share(fix) * log_lik
-        y, S, nis = _matched_innovation(np.exp(log_prior - _log_sum_exp(log_prior)), ys, Ss)
+        y, S, nis = _matched_innovation(np.exp(log_prior - log_sum_exp(log_prior)), ys, Ss)
         cfg = self.config.spf
         g = gate_update(nis, ys.shape[1], cfg, prior.failed_run,
                         None if fix is None else fix.error.cov,
@@ -141,7 +142,7 @@ class GaussianSumFilter:
         elif g.rejected:
             posterior = GsfBelief(prior.mixture, prior.timestamp, prior.bias_cov, g.failed_run)
         else:
-            w, x, P = self._condense(np.exp(log_w - _log_sum_exp(log_w)), means, covs)
+            w, x, P = self._condense(np.exp(log_w - log_sum_exp(log_w)), means, covs)
             posterior = GsfBelief(GaussianMixture(w, x, P), prior.timestamp, bias_cov,
                                   g.failed_run)  # fmt: skip
         return Update(
@@ -215,11 +216,6 @@ def centred_error(measurement: Measurement) -> tuple[GaussianMixture, FloatArray
     vals, vecs = np.linalg.eigh(0.5 * (bias + bias.T))
     bias = (vecs * np.maximum(vals, 1e-12)) @ vecs.T
     return white, 0.5 * (bias + bias.T)
-
-
-def _log_sum_exp(a: FloatArray) -> float:
-    top = float(np.max(a))
-    return top + float(np.log(np.sum(np.exp(a - top))))
 
 
 def _matched_innovation(

@@ -252,8 +252,7 @@ class SigmaPointFilter:
         informative[-1] = not wrong
         rows = self.with_heading(rows, white.heading, informative)
         log_w = log_prior + rows.log_likelihood
-        top = float(np.max(log_w))
-        log_evidence = top + float(np.log(np.sum(np.exp(log_w - top))))
+        log_evidence = log_sum_exp(log_w)
         w = np.exp(log_w - log_evidence)
         xm, Pm = moment_match(w, rows.means, rows.covs, state_residual, state_mean)
         z = white.position - white.error.mean
@@ -458,6 +457,12 @@ def reverting_motion(
     return fx
 
 
+def log_sum_exp(a: FloatArray) -> float:
+    """log(sum(exp(a))) without overflow (shifted by the largest term)."""
+    top = float(np.max(a))
+    return top + float(np.log(np.sum(np.exp(a - top))))
+
+
 def two_component_posterior(both: Correction, eps: float) -> tuple[Correction, float]:
     """One correction from the right-place (row 0) and wrong-place (row 1) corrections
     of a two-component likelihood with wrong-place prior ``eps``.
@@ -470,8 +475,7 @@ def two_component_posterior(both: Correction, eps: float) -> tuple[Correction, f
     probability of a wrong place.
     """
     log_w = np.log([1.0 - eps, eps]) + both.log_likelihood
-    top = float(np.max(log_w))
-    log_evidence = top + float(np.log(np.sum(np.exp(log_w - top))))
+    log_evidence = log_sum_exp(log_w)
     w = np.exp(log_w - log_evidence)
     x, P = moment_match(w, both.means, both.covs, state_residual, state_mean)
     c = Correction(x[None], P[None], both.innovations[:1], both.S[:1], both.nis[:1],
