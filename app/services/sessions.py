@@ -53,7 +53,7 @@ from app.storage.sessions import (
 CREDIBLE_LEVELS = (0.68, 0.95, 0.997)
 # Monte Carlo size for mixture credible areas in replies: ~1 ms, areas to a few percent
 AREA_SAMPLES = 4000
-CONFIGS_KEPT = 256  # parsed filter configs a replica keeps (SessionService._config)
+CONFIGS_KEPT = 256  # parsed configs and filters a replica keeps (SessionService)
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,6 +125,8 @@ class SessionService:
             return kept[1]
         key = repr(config)
         if key not in self._filters:
+            if len(self._filters) >= CONFIGS_KEPT:  # a client's options make configs
+                self._filters.clear()
             self._filters[key] = (
                 SigmaPointFilter(config)
                 if isinstance(config, SpfConfig)
