@@ -27,8 +27,10 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +38,14 @@ import numpy as np
 
 from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.evaluate import score_records
-from app.domain.error_model.support import DEFAULT_INLIER_ALPHA, DEFAULT_SUPPORT_LEVEL
+from app.domain.error_model.support import (
+    DEFAULT_INLIER_ALPHA,
+    DEFAULT_OFFSET_SPREAD_M,
+    DEFAULT_SUPPORT_LEVEL,
+    DEFAULT_VOTE_WEIGHT,
+)
 from app.pipeline.modelbuild import Workspace, fit_condition_classifier, fit_models
-from app.pipeline.support import run_support, served_scores
+from app.pipeline.support import RunSupport, run_support, served_scores
 from app.storage.bundle import MapBundle, open_bundle
 
 I95 = 0.95
@@ -73,34 +80,56 @@ def fold_row(
     config: ErrorModelConfig,
     levels: Sequence[float],
     alphas: Sequence[float | None] = (DEFAULT_INLIER_ALPHA,),
+    widenings: Sequence[tuple[float, float]] = ((DEFAULT_VOTE_WEIGHT, DEFAULT_OFFSET_SPREAD_M),),
 ) -> list[dict[str, Any]]:
     models, clf = _fitted(ws, tuple(rest), config)
     recs = ws.heldout_records(held, rest, clf, from_pairs=True)
     pairs = ws.pair_runs(held, rest)
     out = []
+    bases = {kind: score_records(models, recs, kind=kind) for kind in ("gaussian", "gmm")}
     for level, alpha in itertools.product(levels, alphas):
-        sup = run_support(models, pairs, ws.conditions, recs.query_condition.tolist(), level,
-                          alpha)  # fmt: skip
-        flags = sup.extrapolated
-        row: dict[str, Any] = {"traversal": held, "level": level, "alpha": alpha,
-                               "n": int(flags.size), "flagged": sup.extrapolated_fraction,
-                               "partner": has_partner(ws.bundle, held, rest)}  # fmt: skip
-        for kind in ("gaussian", "gmm"):
-            base = score_records(models, recs, kind=kind)
-            served = served_scores(models, recs, base, sup, kind)
-            i = int(np.flatnonzero(np.isclose(base.levels, I95))[0])
-            row[kind] = {
-                "cov95": float(served.inside[:, i].mean() + served.tie[:, i].mean()),
-                "cov95_unwidened": float(base.inside[:, i].mean() + base.tie[:, i].mean()),
-                "bound_flagged": float(np.median(served.radius[flags, i])) if flags.any() else None,
-                "bound_flagged_unwidened": (
-                    float(np.median(base.radius[flags, i])) if flags.any() else None
-                ),
-                "bound_all": float(np.median(served.radius[:, i])),
-                "bound_all_unwidened": float(np.median(base.radius[:, i])),
-            }
-        out.append(row)
+        sup0 = run_support(models, pairs, ws.conditions, recs.query_condition.tolist(), level,
+                           alpha)  # fmt: skip
+        memo: dict[tuple[object, ...], Any] = {}
+        for vote_weight, spread in widenings:
+            sup = RunSupport(tuple(replace(s, vote_weight=vote_weight, offset_spread_m=spread)
+                                   for s in sup0.supports))  # fmt: skip
+            out.append(_row(ws, held, rest, models, recs, bases, sup, memo,
+                            {"level": level, "alpha": alpha, "vote_weight": vote_weight,
+                             "offset_spread_m": spread}))  # fmt: skip
     return out
+
+
+def _row(
+    ws: Workspace,
+    held: str,
+    rest: Sequence[str],
+    models: Any,
+    recs: Any,
+    bases: dict[str, Any],
+    sup: RunSupport,
+    memo: dict[tuple[object, ...], Any],
+    params: dict[str, Any],
+) -> dict[str, Any]:
+    flags = sup.extrapolated
+    row: dict[str, Any] = {"traversal": held, **params,
+                           "n": int(flags.size), "flagged": sup.extrapolated_fraction,
+                           "partner": has_partner(ws.bundle, held, rest)}  # fmt: skip
+    for kind in ("gaussian", "gmm"):
+        base = bases[kind]
+        served = served_scores(models, recs, base, sup, kind, memo)
+        i = int(np.flatnonzero(np.isclose(base.levels, I95))[0])
+        row[kind] = {
+            "cov95": float(served.inside[:, i].mean() + served.tie[:, i].mean()),
+            "cov95_unwidened": float(base.inside[:, i].mean() + base.tie[:, i].mean()),
+            "bound_flagged": float(np.median(served.radius[flags, i])) if flags.any() else None,
+            "bound_flagged_unwidened": (
+                float(np.median(base.radius[flags, i])) if flags.any() else None
+            ),
+            "bound_all": float(np.median(served.radius[:, i])),
+            "bound_all_unwidened": float(np.median(base.radius[:, i])),
+        }
+    return row
 
 
 def _fmt(row: dict[str, Any]) -> str:
@@ -135,6 +164,45 @@ def choose_alpha(
     return None if best is None else best[1]
 
 
+def ratio(row: dict[str, Any], kind: str) -> float | None:
+    """The flagged fixes' median 95 % bound widened over the same fixes' unwidened one."""
+    g = row[kind]
+    if not g["bound_flagged"] or not g["bound_flagged_unwidened"]:
+        return None
+    return float(g["bound_flagged"] / g["bound_flagged_unwidened"])
+
+
+KINDS = ("gaussian", "gmm")
+MAX_RATIO, MIN_COVERAGE = 2.0, 0.80  # the issue's targets for the widening
+
+
+def widening_summary(rows: Sequence[dict[str, Any]], folds: Sequence[str]) -> tuple[float, float]:
+    """(max flagged-fix ratio over ``folds`` and both models, min coverage at 0.95 of the
+    no-partner ones among them, both models) for rows of one widening."""
+    sel = [r for r in rows if r["traversal"] in folds]
+    ratios = [x for r in sel for k in KINDS if (x := ratio(r, k)) is not None]
+    covs = [r[k]["cov95"] for r in sel if r["partner"] is False for k in KINDS]
+    return max(ratios, default=1.0), min(covs, default=1.0)
+
+
+def choose_widening(rows: Sequence[dict[str, Any]], folds: Sequence[str]) -> tuple[float, float]:
+    """The (vote weight, offset spread) the ``folds`` choose, a rule fixed before any run:
+    of the widenings whose no-partner folds reach coverage >= 0.80 at 0.95 (both models),
+    the one whose flagged fixes widen least (the largest median ratio over the folds);
+    the ratio <= 2 target is reported, not traded for coverage. If none reaches 0.80: the
+    highest coverage. Ties: the smaller parameters."""
+    grid = sorted({(r["vote_weight"], r["offset_spread_m"]) for r in rows})
+    scored = []
+    for w in grid:
+        mine = [r for r in rows if (r["vote_weight"], r["offset_spread_m"]) == w]
+        top, low = widening_summary(mine, folds)
+        scored.append((w, top, low))
+    ok = [x for x in scored if x[2] >= MIN_COVERAGE]
+    if ok:
+        return min(ok, key=lambda x: (x[1], x[0]))[0]
+    return min(scored, key=lambda x: (-x[2], x[0]))[0]
+
+
 def _alpha(v: str) -> float | None:
     return None if v.lower() == "none" else float(v)
 
@@ -146,8 +214,17 @@ def main() -> None:
     p.add_argument("--levels", default=f"{DEFAULT_SUPPORT_LEVEL:g}")
     p.add_argument("--alphas", default=f"{DEFAULT_INLIER_ALPHA:g}",
                    help="inlier-cue alphas, 'none' for votes only")  # fmt: skip
+    p.add_argument("--vote-weights", default=f"{DEFAULT_VOTE_WEIGHT:g}",
+                   help="the widening's vote weights to sweep (crossed with --offset-spreads)")  # fmt: skip
+    p.add_argument("--offset-spreads", default=f"{DEFAULT_OFFSET_SPREAD_M:g}",
+                   help="the widening's pair-offset spreads (m) to sweep")  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the rows here too")
     args = p.parse_args()
+    widenings = [(float(k), float(h)) for k in args.vote_weights.split(",")
+                 for h in args.offset_spreads.split(",")]  # fmt: skip
+    shown = (DEFAULT_VOTE_WEIGHT, DEFAULT_OFFSET_SPREAD_M)
+    if shown not in widenings:
+        shown = widenings[0]
     queries = [q for q in args.queries.split(",") if q]
     levels = [float(v) for v in args.levels.split(",")]
     alphas = [_alpha(v) for v in args.alphas.split(",")]
@@ -158,15 +235,23 @@ def main() -> None:
     t0 = time.perf_counter()
     rows = []
     for held in database:
-        rows += fold_row(ws, held, [t for t in database if t != held], config, levels, alphas)
+        rows += fold_row(ws, held, [t for t in database if t != held], config, levels, alphas,
+                         widenings)  # fmt: skip
+        print(f"# {held} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     for q in queries:
-        rows += fold_row(ws, q, database, config, levels, alphas)
+        rows += fold_row(ws, q, database, config, levels, alphas, widenings)
+        print(f"# {q} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows, indent=1))
+    swept = rows
+    rows = [r for r in rows if (r["vote_weight"], r["offset_spread_m"]) == shown]
     head = ("| held out | partner left | fixes | flagged % | Gaussian cov 0.95 (unwidened -> "
             "served) | GMM cov 0.95 | Gaussian flagged 95 % bound m | GMM flagged 95 % "
             "region radius m | Gaussian all fixes' 95 % bound m |")  # fmt: skip
     for level, alpha in itertools.product(levels, alphas):
         mine = [r for r in rows if r["level"] == level and r["alpha"] == alpha]
-        print(f"\nlevel {level:g}, inlier alpha {alpha}\n\n{head}\n|" + "---|" * 9)
+        print(f"\nlevel {level:g}, inlier alpha {alpha}, vote weight {shown[0]:g}, offset "
+              f"spread {shown[1]:g} m\n\n{head}\n|" + "---|" * 9)  # fmt: skip
         for r in mine:
             print(_fmt(r))
         sel = [r for r in mine if r["traversal"] in database]
@@ -182,8 +267,8 @@ def main() -> None:
         lv = [r for r in rows if r["level"] == levels[0]]
         for held in database:
             a = choose_alpha(lv, [t for t in database if t != held])
-            r = next((r for r in lv if r["traversal"] == held and r["alpha"] == a), None)
-            f = "-" if r is None else f"{100 * r['flagged']:.1f}"
+            hit = next((r for r in lv if r["traversal"] == held and r["alpha"] == a), None)
+            f = "-" if hit is None else f"{100 * hit['flagged']:.1f}"
             print(f"| {held} | {a} | {f} |")
         print(f"all 9 folds choose alpha {choose_alpha(lv, database)}")
     if len(levels) > 1:
@@ -192,13 +277,67 @@ def main() -> None:
         la = [r for r in rows if r["alpha"] == alphas[0]]
         for held in database:
             lv_ = choose_alpha(la, [t for t in database if t != held], key="level")
-            r = next((r for r in la if r["traversal"] == held and r["level"] == lv_), None)
-            f = "-" if r is None else f"{100 * r['flagged']:.1f}"
+            hit = next((r for r in la if r["traversal"] == held and r["level"] == lv_), None)
+            f = "-" if hit is None else f"{100 * hit['flagged']:.1f}"
             print(f"| {held} | {lv_} | {f} |")
         print(f"all 9 folds choose level {choose_alpha(la, database, key='level')}")
-    if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=1))
+    if len(widenings) > 1:
+        _print_widenings(swept, database, queries, levels[0], alphas[0])
     print(f"\n{time.perf_counter() - t0:.0f} s")
+
+
+def _print_widenings(
+    rows: Sequence[dict[str, Any]],
+    database: Sequence[str],
+    queries: Sequence[str],
+    level: float,
+    alpha: float | None,
+) -> None:
+    """The trade-off curve over the widenings and their leave-one-fold-out choice."""
+    rows = [r for r in rows if r["level"] == level and r["alpha"] == alpha]
+    grid = sorted({(r["vote_weight"], r["offset_spread_m"]) for r in rows})
+    no = [t for t in database if any(r["traversal"] == t and r["partner"] is False for r in rows)]
+
+    def pair(x: float | None, y: float | None, f: str = ".2f") -> str:
+        return " / ".join("-" if v is None else format(v, f) for v in (x, y))
+
+    print(f"\nthe widening's trade-off (level {level:g}, alpha {alpha}): per no-partner fold, "
+          "coverage at 0.95 Gaussian / GMM and the flagged fixes' median 95 % bound "
+          "widened / unwidened, Gaussian / GMM; the partner folds' and the drives' largest "
+          "such ratio\n")  # fmt: skip
+    cols = " | ".join(f"{t} coverage | {t} ratio" for t in no)
+    print(f"| vote weight | offset spread m | {cols} | partner folds: max ratio | "
+          "drives: max ratio | drives: median ratio |\n|" + "---|" * (4 + 2 * len(no) + 1))  # fmt: skip
+    for w in grid:
+        mine = {r["traversal"]: r for r in rows
+                if (r["vote_weight"], r["offset_spread_m"]) == w}  # fmt: skip
+        cells = []
+        for t in no:
+            r = mine[t]
+            cells.append(pair(r["gaussian"]["cov95"], r["gmm"]["cov95"], ".3f"))
+            cells.append(pair(ratio(r, "gaussian"), ratio(r, "gmm")))
+        yes = [t for t in database if t not in no]
+
+        def top(names: Sequence[str], f: Any = max, mine: dict[str, Any] = mine) -> str:
+            v = {k: [x for t in names if t in mine and (x := ratio(mine[t], k)) is not None]
+                 for k in KINDS}  # fmt: skip
+            g, m = (float(f(v[k])) if v[k] else None for k in KINDS)
+            return pair(g, m)
+
+        print(f"| {w[0]:g} | {w[1]:g} | " + " | ".join(cells)
+              + f" | {top(yes)} | {top(queries)} | {top(queries, np.median)} |")  # fmt: skip
+    print("\nleave-one-fold-out choice of the widening (choose_widening): | held-out fold | "
+          "(vote weight, spread m) the other 8 choose | its coverage at 0.95 Gaussian / GMM "
+          "| its ratio Gaussian / GMM |")  # fmt: skip
+    for held in database:
+        w = choose_widening(rows, [t for t in database if t != held])
+        r = next(r for r in rows if r["traversal"] == held
+                 and (r["vote_weight"], r["offset_spread_m"]) == w)  # fmt: skip
+        print(
+            f"| {held} | {w} | {pair(r['gaussian']['cov95'], r['gmm']['cov95'], '.3f')} "
+            f"| {pair(ratio(r, 'gaussian'), ratio(r, 'gmm'))} |"
+        )
+    print(f"all 9 folds choose {choose_widening(rows, database)}")
 
 
 if __name__ == "__main__":

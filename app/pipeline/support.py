@@ -25,7 +25,9 @@ from app.domain.calibration.metrics import CoverageScores
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.support import (
     DEFAULT_INLIER_ALPHA,
+    DEFAULT_OFFSET_SPREAD_M,
     DEFAULT_SUPPORT_LEVEL,
+    DEFAULT_VOTE_WEIGHT,
     Support,
     TraversalFix,
     assess_support,
@@ -63,11 +65,14 @@ def run_support(
     query_condition: Sequence[str | None] | None = None,
     level: float = DEFAULT_SUPPORT_LEVEL,
     alpha: float | None = DEFAULT_INLIER_ALPHA,
+    vote_weight: float = DEFAULT_VOTE_WEIGHT,
+    offset_spread_m: float = DEFAULT_OFFSET_SPREAD_M,
 ) -> RunSupport:
     """Support of every fixed frame of the winner run of ``runs`` (one query traversal's
     pair runs against each database traversal); ``query_condition`` per frame as the
     service estimates it (default: the run's own); ``alpha`` None: votes only (still
-    weighed by the map's between-pair offsets, which the votes' right-place chance uses)."""
+    weighed by the map's between-pair offsets, which the votes' right-place chance uses);
+    ``vote_weight`` / ``offset_spread_m``: the widening's parameters (``support.py``)."""
     kpm = np.stack([r.n_kpm for r in runs])
     ok = np.stack([r.ok for r in runs])
     pick = np.where(ok.any(axis=0), np.where(ok, kpm, -1).argmax(axis=0), kpm.argmax(axis=0))
@@ -98,7 +103,8 @@ def run_support(
             inliers = inlier_evidence(wm.data, wm.group_for(qc[i]), winner.n_kpm, alpha)
         out.append(assess_support(winner, [f for f in fixes if f is not winner], level,
                                   inliers, offsets,
-                                  pair_offset_weights(wm.data, winner.n_kpm)))  # fmt: skip
+                                  pair_offset_weights(wm.data, winner.n_kpm), vote_weight,
+                                  offset_spread_m))  # fmt: skip
     return RunSupport(tuple(out))
 
 
@@ -108,9 +114,13 @@ def served_scores(
     base: CoverageScores,
     support: RunSupport,
     kind: str,
+    memo: dict[tuple[object, ...], tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]]
+    | None = None,
 ) -> CoverageScores:
     """``base`` (``score_records`` of ``records``) with every extrapolated fix's row
-    replaced by its widened region's verdict (in the ego frame, like the records)."""
+    replaced by its widened region's verdict (in the ego frame, like the records).
+    ``memo``: verdicts kept across calls by (kind, row, the widening parameters that fix's
+    widening uses), for a sweep over those parameters on the same ``records``."""
     ok = records.only_ok()
     flags = support.extrapolated
     if not flags.any():
@@ -119,26 +129,44 @@ def served_scores(
              ("inside", "tie", "mass_inside", "mass_on", "radius")}  # fmt: skip
     levels = base.levels
     for row in np.flatnonzero(flags):
-        m = str(ok.db_traversal[row])
-        model = models[m]
-        group = model.group_for(str(ok.query_condition[row]))
-        u = model.predict(int(ok.n_kpm[row]), 0.0, kind=kind, levels=levels.tolist(), group=group)
         s = support.supports[row]
-        e = ok.err_ego[row]
-        if kind == "gaussian":
-            w = widen_gaussian(u, s, seed=int(row))
-            assert w.bounds is not None
-            inside, radius = np.hypot(*e) <= w.bounds, w.bounds
+        by = (s.widened_by or "").split("+")
+        key = (kind, int(row), s.vote_weight if "votes" in by else None,
+               s.offset_spread_m if "pair_offsets" in by else None)  # fmt: skip
+        if memo is not None and key in memo:
+            inside, radius = memo[key]
         else:
-            from app.domain.error_model.contours import mixture_logpdf
-
-            w = widen_gmm(u, s, seed=int(row))
-            assert w.log_thresholds is not None
-            inside = mixture_logpdf(w.mixture, e[None, :])[0] >= w.log_thresholds
-            radius = w.equivalent_radii
+            inside, radius = _widened_verdict(models, ok, int(row), s, kind, levels)
+            if memo is not None:
+                memo[key] = (inside, radius)
         parts["inside"][row] = inside
         parts["tie"][row] = False
         parts["mass_inside"][row] = levels
         parts["mass_on"][row] = 0.0
         parts["radius"][row] = radius
     return CoverageScores(levels, **parts)
+
+
+def _widened_verdict(
+    models: Mapping[str, TraversalErrorModel],
+    ok: ErrorRecords,
+    row: int,
+    s: Support,
+    kind: str,
+    levels: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+    """(inside (L,), region radius (L,)) of fix ``row``'s widened answer."""
+    from app.domain.error_model.contours import mixture_logpdf
+
+    model = models[str(ok.db_traversal[row])]
+    group = model.group_for(str(ok.query_condition[row]))
+    u = model.predict(int(ok.n_kpm[row]), 0.0, kind=kind, levels=levels.tolist(), group=group)
+    e = ok.err_ego[row]
+    if kind == "gaussian":
+        w = widen_gaussian(u, s, seed=row)
+        assert w.bounds is not None
+        return np.hypot(*e) <= w.bounds, np.asarray(w.bounds, float)
+    w = widen_gmm(u, s, seed=row)
+    assert w.log_thresholds is not None
+    inside = mixture_logpdf(w.mixture, e[None, :])[0] >= w.log_thresholds
+    return np.asarray(inside, bool), np.asarray(w.equivalent_radii, float)

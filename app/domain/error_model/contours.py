@@ -12,7 +12,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import logsumexp
 
 from app.domain.error_model.bounds import ecdf_masses, weighted_conformal_quantiles
 from app.domain.types import FloatArray, GaussianMixture
@@ -24,6 +23,15 @@ def component_logpdf(mixture: GaussianMixture, points: FloatArray) -> FloatArray
     """log N(points; mu_k, Sigma_k) for every component: (m, k) for points (m, n)."""
     pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
     n = mixture.dim
+    if n == 2:  # closed form (the error models' case): a batched solve is ~5x slower
+        c = mixture.covs
+        det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0]
+        dx = pts[None, :, 0] - mixture.means[:, None, 0]  # (k, m)
+        dy = pts[None, :, 1] - mixture.means[:, None, 1]
+        num = c[:, 1, 1, None] * dx * dx - (c[:, 0, 1] + c[:, 1, 0])[:, None] * dx * dy
+        maha = (num + c[:, 0, 0, None] * dy * dy) / det[:, None]
+        out2 = -0.5 * (maha + np.log(det)[:, None] + 2.0 * np.log(2.0 * np.pi))
+        return np.asarray(out2.T)
     chol = np.linalg.cholesky(mixture.covs)  # (k, n, n)
     diff = pts[None, :, :] - mixture.means[:, None, :]  # (k, m, n)
     sol = np.linalg.solve(chol, np.swapaxes(diff, 1, 2))  # (k, n, m)
@@ -37,7 +45,11 @@ def mixture_logpdf(mixture: GaussianMixture, points: FloatArray) -> FloatArray:
     """log p(points) of the mixture: (m,) for points (m, n)."""
     with np.errstate(divide="ignore"):
         log_w = np.log(mixture.weights)
-    return np.asarray(logsumexp(component_logpdf(mixture, points) + log_w[None, :], axis=1))
+    x = component_logpdf(mixture, points) + log_w[None, :]
+    top = x.max(axis=1)
+    top = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):  # log-sum-exp, without scipy's per-call overhead
+        return np.asarray(top + np.log(np.exp(x - top[:, None]).sum(axis=1)))
 
 
 def sample_mixture(mixture: GaussianMixture, n: int, rng: np.random.Generator) -> FloatArray:

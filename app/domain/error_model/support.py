@@ -30,10 +30,18 @@ evidence. No ground truth is used, and nothing is tuned: 1/2 is "more likely tha
 **Widening** (:func:`widen_gaussian`, :func:`widen_gmm`). An extrapolated fix's error
 is, with the evidence at hand, either the winner's model (the winner is right) or the
 offset to a disagreeing condition's fix (that condition is right). The winner counts
-once and each vote by its right-place probability r: with N = 1 + sum r over the n
-votes, each disagreeing fix gets r / N, a component at error -d with that fix's model
-covariance, and the winner the rest (all votes sure: 1 / (n + 1) each). No factor is tuned: the weights are vote counts and the
-spread is the observed disagreement. A supported fix is returned unchanged.
+once and each vote ``vote_weight`` times its right-place probability r: with
+N = 1 + k sum r over the n votes, each disagreeing fix gets k r / N, a component at
+error -d with that fix's model covariance, and the winner the rest (k = 1, all votes
+sure: 1 / (n + 1) each). The served region is never narrower than the unwidened one:
+the Gaussian's bound at c is the larger of the mixture's c-quantile of ||delta|| and
+the unwidened bound (the union of the two discs), the GMM's region at c the widened
+mixture's density contour low enough to hold both its own c-HDR and the whole
+unwidened region; either still holds at least c of the mixture. A supported fix is
+returned unchanged. The two design parameters, ``vote_weight`` (how much a vote counts
+against the winner) and ``offset_spread_m`` (below), trade the flagged fixes' width
+against the coverage where the map lacks the kind; they are chosen leave-one-fold-out
+by ``bench/support_flag.py`` (:data:`DEFAULT_VOTE_WEIGHT`, :data:`DEFAULT_OFFSET_SPREAD_M`).
 
 **Second cue: the winner's inliers against its cell's own records** (:class:`InlierEvidence`).
 The votes need another condition to verify the query, and at night almost none does
@@ -58,7 +66,9 @@ metres out and more scattered), each pair by how much the fix is like it by its 
 (:func:`pair_offset_weights`: the density of the fix's n_kpm under the pair's own n_kpm
 distribution, stored as quantiles; a fix with too few inliers for its cell's kind is
 like the pairs that match that poorly, mostly across a lane, not the same-kind pairs
-near zero; with no quantiles stored each pair counts once); disagreeing votes, when
+near zero; with no quantiles stored each pair counts once); each stored pair's offset
+is one draw of its kind's, so its scatter is widened by ``offset_spread_m`` (sd, m,
+isotropic: how far a new pair's offset lies from a stored one). Disagreeing votes, when
 there are any, keep their shares as above.
 """
 
@@ -94,6 +104,12 @@ DEFAULT_INLIER_ALPHA = 0.05
 MIN_EVIDENCE_RECORDS = 50  # own fixes a cell needs before the inlier cue judges by it
 EVIDENCE_QUANTILES = 101  # n_kpm quantiles stored per cell (0, 1, ..., 100 %)
 WIDEN_SAMPLES = 4000
+WIDEN_HDR_SAMPLES = 20_000  # draws behind a widened GMM's regions
+#: the widening's two design parameters (module doc, "Widening"); chosen by the
+#: leave-one-fold-out rule of ``bench/support_flag.py --vote-weights/--offset-spreads``
+#: over the fleet bundle's 9 folds (docs/error_models.md)
+DEFAULT_VOTE_WEIGHT = 1.0
+DEFAULT_OFFSET_SPREAD_M = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -261,6 +277,10 @@ class Support:
     offsets: tuple[FloatArray, FloatArray] | None = None
     # (P,) how much the winner is like each pair by its inliers (pair_offset_weights)
     offset_weights: FloatArray | None = None
+    # the widening's design parameters (module doc): how much a disagreeing vote counts
+    # against the winner, and the sd (m) a new pair's offset has about a stored one
+    vote_weight: float = DEFAULT_VOTE_WEIGHT
+    offset_spread_m: float = DEFAULT_OFFSET_SPREAD_M
 
     @property
     def disagree_probability(self) -> float:
@@ -382,6 +402,8 @@ def assess_support(
     inliers: InlierEvidence | None = None,
     offsets: tuple[FloatArray, FloatArray] | None = None,
     offset_weights: FloatArray | None = None,
+    vote_weight: float = DEFAULT_VOTE_WEIGHT,
+    offset_spread_m: float = DEFAULT_OFFSET_SPREAD_M,
 ) -> Support:
     """:class:`Support` of ``winner`` from the other traversals' best fixes and, when
     given, the inlier cue and the map's between-pair offsets in the frame of ``xy``
@@ -404,18 +426,26 @@ def assess_support(
                                  np.asarray(f.covariance, float), r))  # fmt: skip
     below = inliers is not None and inliers.below and offsets is not None and len(offsets[0]) > 0
     status = EXTRAPOLATED if majority_disagrees(votes) > 0.5 or below else SUPPORTED
-    return Support(status, tuple(votes), level, winner.traversal, inliers, offsets, offset_weights)
+    return Support(status, tuple(votes), level, winner.traversal, inliers, offsets, offset_weights,
+                   vote_weight, offset_spread_m)  # fmt: skip
 
 
 def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray, FloatArray]]]:
-    """(winner's weight, [(weight, error mean (2,), covariance (2, 2))]) of the widening."""
+    """(winner's weight, [(weight, error mean (2,), covariance (2, 2))]) of the widening.
+
+    The winner counts once and each vote ``vote_weight`` times its right-place chance;
+    the pair-offset widening gives the winner's share to the map's pairs, each pair's
+    scatter widened by ``offset_spread_m`` (a new pair's offset about a stored one).
+    Alternatives of zero weight are left out."""
     by = (support.widened_by or "").split("+")
     w0: float = 1.0
     alts: list[tuple[float, FloatArray, FloatArray]] = []
     if "votes" in by:  # the winner and each vote count once, a vote by its right-place chance
+        k = max(float(support.vote_weight), 0.0)
         dis = support.disagreeing
-        n_eff = 1.0 + sum(v.right_place for v in support.votes)
-        alts = [(v.right_place / n_eff, -v.offset, v.covariance) for v in dis]
+        n_eff = 1.0 + k * sum(v.right_place for v in support.votes)
+        alts = [(k * v.right_place / n_eff, -v.offset, v.covariance) for v in dis]
+        alts = [a for a in alts if a[0] > 0.0]
         w0 = 1.0 - sum(w for w, _, _ in alts)
     if "pair_offsets" in by:  # the winner's cell has no evidence: its share goes to the map's pairs
         assert support.offsets is not None
@@ -423,7 +453,9 @@ def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray,
         pw = support.offset_weights
         if pw is None or len(pw) != len(means):
             pw = np.full(len(means), 1.0 / len(means))
-        alts += [(w0 * float(p), m, c) for p, m, c in zip(pw, means, covs, strict=True) if p > 0]
+        extra = float(support.offset_spread_m) ** 2 * np.eye(2)
+        alts += [(w0 * float(p), m, c + extra) for p, m, c in zip(pw, means, covs, strict=True)
+                 if p > 0]  # fmt: skip
         w0 = 0.0
     return w0, alts
 
@@ -460,33 +492,48 @@ def _split_floor(u: Uncertainty) -> tuple[GaussianMixture, GaussianMixture | Non
     return u.core_mixture(), GaussianMixture(np.ones(1), mix.means[-1:], mix.covs[-1:])
 
 
+def _psd_max(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a + (b - a)_+`` (negative eigenvalues of b - a dropped): >= both a and b in the
+    positive-semidefinite order, so no direction's variance is below either's."""
+    vals, vecs = np.linalg.eigh(0.5 * ((b - a) + (b - a).T))
+    return np.asarray(a + (vecs * np.maximum(vals, 0.0)) @ vecs.T)
+
+
 def widen_gaussian(u: Uncertainty, support: Support, seed: int = 0) -> Uncertainty:
     """The Gaussian model's answer widened for an extrapolated fix (unchanged otherwise).
 
-    The radial bounds become the c-quantiles of ||delta|| under the mixture of the
-    winner's answer (its own bounds: P(||delta|| <= sigma_c) = c, interpolated) and the
-    alternatives (Monte Carlo, fixed seed); the covariance is the mixture's second
-    moment about zero (what an SPF takes as R).
+    The mixture of the winner's answer (its own bounds: P(||delta|| <= sigma_c) = c,
+    interpolated) and the alternatives gives the c-quantiles of ||delta|| (Monte Carlo,
+    fixed seed); the served bound is the larger of that and the unwidened bound (the
+    served P(||delta|| <= r) is the smaller of the two), so a widened bound is never
+    narrower than the same fix's unwidened one, and it still holds at least c of the
+    mixture. The covariance (what an SPF takes as R) is the mixture's second moment
+    about zero, raised where needed to the unwidened covariance (:func:`_psd_max`).
     """
     w0, alts = alternatives(support)
     if not alts or u.bounds is None:
         return u
     rng = np.random.default_rng(seed)
     radii = np.linspace(0.0, _reach(u.bounds, alts), 2048)
-    cdf = w0 * _winner_cdf(u.levels, u.bounds, radii)
+    own = _winner_cdf(u.levels, u.bounds, radii)
+    cdf = w0 * own
     for w, m, c in alts:
         x = sample_mixture(GaussianMixture(np.ones(1), m[None], c[None]), WIDEN_SAMPLES, rng)
         r = np.sort(np.hypot(x[:, 0], x[:, 1]))
         cdf += w * np.searchsorted(r, radii, side="right") / r.size
-    bounds = np.interp(u.levels, cdf, radii)
+    cdf = np.minimum(cdf, own)  # the union of the two discs
+    bounds = np.maximum(np.interp(u.levels, cdf, radii), u.bounds)
     bounds = np.where(np.isfinite(u.bounds), bounds, np.inf)
     core = GaussianMixture(np.ones(1), np.zeros((1, 2)), u.covariance[None])
     mix = _widened_mixture(core, support, None)
     prob = u.prob_within
     if u.radius is not None:
         prob = float(np.interp(u.radius, radii, cdf))
-    return replace(u, covariance=_second_moment(mix), mixture=mix, bounds=bounds,
-                   equivalent_radii=bounds, prob_within=prob)  # fmt: skip
+        if u.prob_within is not None:
+            prob = min(prob, float(u.prob_within))
+    cov = _psd_max(np.asarray(u.covariance, float), _second_moment(mix))
+    return replace(u, covariance=cov, mixture=mix, bounds=bounds, equivalent_radii=bounds,
+                   prob_within=prob)  # fmt: skip
 
 
 def _reach(bounds: FloatArray, alts: Sequence[tuple[float, FloatArray, FloatArray]]) -> float:
@@ -506,25 +553,56 @@ def _winner_cdf(levels: FloatArray, bounds: FloatArray, radii: FloatArray) -> Fl
 
 
 def widen_gmm(u: Uncertainty, support: Support, seed: int = 0) -> Uncertainty:
-    """The GMM's answer widened for an extrapolated fix (unchanged otherwise): the mixture
-    gains the alternatives (the wrong-place floor stays last), and the regions become
-    the widened mixture's own highest-density regions (Monte Carlo, fixed seed)."""
+    """The GMM's answer widened for an extrapolated fix (unchanged otherwise).
+
+    The mixture gains the alternatives (the wrong-place floor stays last). Each level's
+    region is the widened mixture's density contour {p_w >= t} at the lower of two
+    thresholds: its own HDR threshold (Monte Carlo, fixed seed), and the lowest p_w over
+    the unwidened region (draws of the unwidened mixture inside it). So the widened
+    region contains the unwidened one (never narrower, at any level) and holds at
+    least c of the widened mixture. Its area, radial bounds and covariance are never
+    below the unwidened ones either."""
     _, alts = alternatives(support)
     if not alts:
         return u
     core, floor = _split_floor(u)
     mix = _widened_mixture(core, support, floor, u.floor_weight)
-    points, logp = sample_with_log_density(mix, 20_000, seed)
+    points, logp = sample_with_log_density(mix, WIDEN_HDR_SAMPLES, seed)
     thresholds = np.quantile(logp, 1.0 - u.levels)
-    if u.log_thresholds is not None:  # an insufficient level stays unbounded
+    if u.log_thresholds is not None:
+        thresholds = np.minimum(thresholds, _lowest_over(u, mix, seed + 1))
+        # an insufficient level stays unbounded
         thresholds = np.where(np.isfinite(u.log_thresholds), thresholds, -np.inf)
     eq = np.sqrt(hdr_areas(logp, thresholds) / np.pi)
+    eq = np.maximum(eq, u.equivalent_radii)
     norm = np.hypot(points[:, 0], points[:, 1])
     radial = np.quantile(norm, u.levels)
-    prob = u.prob_within if u.radius is None else float(np.mean(norm <= u.radius))
+    if u.radial_bounds is not None:
+        radial = np.maximum(radial, u.radial_bounds)
+    prob = u.prob_within
+    if u.radius is not None:
+        prob = float(np.mean(norm <= u.radius))
+        if u.prob_within is not None:
+            prob = min(prob, float(u.prob_within))
     core_w = without_floor_of(mix, u.floor_weight)
-    return replace(u, mixture=mix, covariance=_second_moment(core_w), log_thresholds=thresholds,
+    cov = _psd_max(np.asarray(u.covariance, float), _second_moment(core_w))
+    return replace(u, mixture=mix, covariance=cov, log_thresholds=thresholds,
                    equivalent_radii=eq, radial_bounds=radial, prob_within=prob)  # fmt: skip
+
+
+def _lowest_over(u: Uncertainty, widened: GaussianMixture, seed: int) -> FloatArray:
+    """(L,) the lowest log p_w over each level's unwidened region {p_u >= t_u} (draws of
+    the unwidened mixture that fall inside it; -inf where the region is unbounded)."""
+    assert u.log_thresholds is not None
+    pts, lp_u = sample_with_log_density(u.mixture, WIDEN_HDR_SAMPLES, seed)
+    lp_w = mixture_logpdf(widened, pts)
+    order = np.argsort(-lp_u)  # densest first: region j is a prefix of this order
+    running = np.minimum.accumulate(lp_w[order])
+    inside = np.searchsorted(-lp_u[order], -np.asarray(u.log_thresholds), side="right")
+    out = np.full(inside.shape, np.inf)
+    has = inside > 0
+    out[has] = running[inside[has] - 1]
+    return np.where(np.isfinite(u.log_thresholds), out, -np.inf)
 
 
 def without_floor_of(mix: GaussianMixture, floor_weight: float) -> GaussianMixture:

@@ -289,3 +289,80 @@ def test_a_fix_with_few_inliers_is_widened_toward_the_pairs_that_match_as_poorly
     assert w0 == 0.0 and len(alts) == 1 and alts[0][1] == pytest.approx([0.0, 4.5], abs=0.1)
     even = assess_support(WINNER, [], inliers=weak, offsets=offsets)
     assert [w for w, _, _ in alternatives(even)[1]] == pytest.approx([0.5, 0.5])
+
+
+# -- a widening never narrows: random supports -----------------------------------------
+
+
+def _random_support(rng: np.random.Generator, weak: object, kind: int) -> object:
+    """Votes, pair offsets or both, at random places and scatters; some tight pairs near
+    zero (the same-kind pairs) that alone would answer more narrowly than the cell."""
+    from app.domain.error_model.support import Support
+
+    p = int(rng.integers(1, 6))
+    means = rng.normal(scale=rng.uniform(0.05, 6.0), size=(p, 2))
+    sd = rng.uniform(0.05, 2.0, size=p)
+    covs = np.stack([s**2 * np.eye(2) for s in sd])
+    votes = [TraversalFix(f"v{i}", f"c{i}", rng.normal(scale=rng.uniform(1.0, 15.0), size=2),
+                          30, rng.uniform(0.01, 1.0) * np.eye(2)) for i in range(int(rng.integers(1, 4)))]  # fmt: skip
+    winner = TraversalFix("w", "night", np.zeros(2), 300, rng.uniform(0.01, 1.0) * np.eye(2))
+    s = assess_support(winner, votes if kind != 1 else [], inliers=weak if kind else None,  # type: ignore[arg-type]
+                       offsets=(means, covs), offset_weights=rng.dirichlet(np.ones(p)),
+                       vote_weight=float(rng.choice([0.25, 1.0, 3.0])),
+                       offset_spread_m=float(rng.choice([0.0, 0.5])))  # fmt: skip
+    assert isinstance(s, Support)
+    return s
+
+
+def test_a_widened_region_contains_the_unwidened_one_over_many_random_supports(
+    answers: tuple[Uncertainty, Uncertainty],
+) -> None:
+    from app.domain.error_model.contours import mixture_logpdf, sample_with_log_density
+    from app.domain.error_model.support import Support
+
+    g, m = answers
+    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+    weak = inlier_evidence(model.data, "same_condition", 90)
+    rng = np.random.default_rng(7)
+    assert g.bounds is not None and m.log_thresholds is not None and m.radial_bounds is not None
+    pts, lp = sample_with_log_density(m.mixture, 4000, seed=99)  # fresh draws, not the fit's
+    checked, escaped, inside_total = 0, 0, 0
+    for i in range(60):
+        s = _random_support(rng, weak, i % 3)
+        assert isinstance(s, Support)
+        if not s.extrapolated:
+            continue
+        checked += 1
+        wg, wm = widen_gaussian(g, s, seed=i), widen_gmm(m, s, seed=i)
+        assert wg.bounds is not None and wm.log_thresholds is not None
+        assert np.all(wg.bounds >= g.bounds)  # every level, exactly
+        assert np.all(wm.equivalent_radii >= m.equivalent_radii)
+        assert wm.radial_bounds is not None and np.all(wm.radial_bounds >= m.radial_bounds)
+        for u, w in ((g, wg), (m, wm)):  # R never narrower in any direction
+            assert np.linalg.eigvalsh(w.covariance - u.covariance).min() >= -1e-9
+        assert wg.prob_within is not None and g.prob_within is not None
+        assert wg.prob_within <= g.prob_within + 1e-12
+        # every fresh point of each unwidened region lies in the widened one (the contour
+        # is set from other draws of the unwidened region: a point past all of them, at
+        # its very edge, is the only way out)
+        lw = mixture_logpdf(wm.mixture, pts)
+        inside_u = lp[:, None] >= m.log_thresholds[None, :]
+        inside_w = lw[:, None] >= wm.log_thresholds[None, :]
+        escaped += int((inside_u & ~inside_w).sum())
+        inside_total += int(inside_u.sum())
+    assert checked >= 40
+    assert escaped <= 1e-3 * inside_total
+
+
+def test_the_widenings_parameters_scale_the_votes_and_spread_the_pairs() -> None:
+    lane = TraversalFix("sunny_1", "sunny", np.array([0.1, -4.5]), 25, TIGHT)
+    s = assess_support(WINNER, [lane], offsets=LANES, vote_weight=0.5)
+    w0, alts = alternatives(s)
+    assert [w for w, _, _ in alts] == pytest.approx([0.5 / 1.5]) and w0 == pytest.approx(2 / 3)
+    none = assess_support(WINNER, [lane], offsets=LANES, vote_weight=0.0)
+    assert none.extrapolated and alternatives(none) == (1.0, [])  # flagged, not widened
+    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+    weak = inlier_evidence(model.data, "same_condition", 90)
+    spread = assess_support(WINNER, [], inliers=weak, offsets=LANES, offset_spread_m=1.0)
+    _, alts = alternatives(spread)
+    assert np.stack([c for _, _, c in alts]) == pytest.approx(LANES[1] + np.eye(2))
