@@ -219,10 +219,17 @@ def main() -> None:
     p.add_argument("--offset-spreads", default=f"{DEFAULT_OFFSET_SPREAD_M:g}",
                    help="the widening's pair-offset spreads (m) to sweep")  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the rows here too")
+    p.add_argument("--from-json", type=Path, default=None,
+                   help="print the tables of the rows an earlier --json run wrote")  # fmt: skip
+    p.add_argument("--show", default=None,
+                   help="the widening 'vote_weight,spread' whose full table is printed")  # fmt: skip
     args = p.parse_args()
     widenings = [(float(k), float(h)) for k in args.vote_weights.split(",")
                  for h in args.offset_spreads.split(",")]  # fmt: skip
     shown = (DEFAULT_VOTE_WEIGHT, DEFAULT_OFFSET_SPREAD_M)
+    if args.show:
+        k, h = (float(v) for v in args.show.split(","))
+        shown = (k, h)
     if shown not in widenings:
         shown = widenings[0]
     queries = [q for q in args.queries.split(",") if q]
@@ -233,12 +240,14 @@ def main() -> None:
     ws = Workspace.open(bundle, database + queries)
     config = ErrorModelConfig()
     t0 = time.perf_counter()
-    rows = []
-    for held in database:
+    rows: list[dict[str, Any]] = []
+    if args.from_json is not None:  # the tables of an earlier run, nothing computed
+        rows = json.loads(args.from_json.read_text())
+    for held in database if args.from_json is None else []:
         rows += fold_row(ws, held, [t for t in database if t != held], config, levels, alphas,
                          widenings)  # fmt: skip
         print(f"# {held} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-    for q in queries:
+    for q in queries if args.from_json is None else []:
         rows += fold_row(ws, q, database, config, levels, alphas, widenings)
         print(f"# {q} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     if args.json is not None:

@@ -42,6 +42,8 @@ returned unchanged. The two design parameters, ``vote_weight`` (how much a vote 
 against the winner) and ``offset_spread_m`` (below), trade the flagged fixes' width
 against the coverage where the map lacks the kind; they are chosen leave-one-fold-out
 by ``bench/support_flag.py`` (:data:`DEFAULT_VOTE_WEIGHT`, :data:`DEFAULT_OFFSET_SPREAD_M`).
+The folds chose vote weight 0: a fix flagged by the votes alone is flagged (the client
+may ask ``no_fix``) but answered as unflagged; the inlier cue's fixes are widened.
 
 **Second cue: the winner's inliers against its cell's own records** (:class:`InlierEvidence`).
 The votes need another condition to verify the query, and at night almost none does
@@ -105,11 +107,16 @@ MIN_EVIDENCE_RECORDS = 50  # own fixes a cell needs before the inlier cue judges
 EVIDENCE_QUANTILES = 101  # n_kpm quantiles stored per cell (0, 1, ..., 100 %)
 WIDEN_SAMPLES = 4000
 WIDEN_HDR_SAMPLES = 20_000  # draws behind a widened GMM's regions
-#: the widening's two design parameters (module doc, "Widening"); chosen by the
-#: leave-one-fold-out rule of ``bench/support_flag.py --vote-weights/--offset-spreads``
-#: over the fleet bundle's 9 folds (docs/error_models.md)
-DEFAULT_VOTE_WEIGHT = 1.0
-DEFAULT_OFFSET_SPREAD_M = 0.0
+#: the widening's two design parameters (module doc, "Widening"), the choice of the
+#: leave-one-fold-out rule (``bench.support_flag.choose_widening``) over the fleet
+#: bundle's 9 folds from vote weights 0 / 0.5 / 1 x spreads 0 / 1 / 2 m (``bench/
+#: support_flag.py --vote-weights 0,0.5,1 --offset-spreads 0,1,2``; docs/error_models.md):
+#: all nine choose (0, 1 m), and each fold's other eight choose it too, but night_2's
+#: (whose eight have no fold that the spread changes: (0, 0)). A vote weight above 0 buys
+#: no coverage on the no-partner folds (their cells already hold 0.99 at 0.95 there) and
+#: widens the flags on partner folds 3-6x, so the votes flag without widening
+DEFAULT_VOTE_WEIGHT = 0.0
+DEFAULT_OFFSET_SPREAD_M = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -332,11 +339,12 @@ class Support:
     @property
     def widened_by(self) -> str | None:
         """What an extrapolated fix is widened by: "votes", "pair_offsets" (the inlier
-        cue), "votes+pair_offsets" or None (a supported fix)."""
+        cue), "votes+pair_offsets" or None (a supported fix, or one flagged by the votes
+        alone while they widen by nothing: ``vote_weight`` 0, answered as unflagged)."""
         if not self.extrapolated:
             return None
         parts = []
-        if self.votes_disagree and self.disagreeing:
+        if self.votes_disagree and self.disagreeing and self.vote_weight > 0.0:
             parts.append("votes")
         e = self.inliers
         if e is not None and e.below and self.offsets is not None and len(self.offsets[0]):

@@ -78,10 +78,14 @@ def test_a_flagged_fix_gets_a_wider_region_and_a_supported_one_none(
     answers: tuple[Uncertainty, Uncertainty],
 ) -> None:
     g, m = answers
-    flagged = assess_support(WINNER, [fix("sunny_1", "sunny", (0.0, -4.5)),
-                                      fix("snow_1", "snow", (0.2, -4.4))])  # fmt: skip
+    lanes = [fix("sunny_1", "sunny", (0.0, -4.5)), fix("snow_1", "snow", (0.2, -4.4))]
+    flagged = assess_support(WINNER, lanes, vote_weight=1.0)  # the votes widen (not the default)
     supported = assess_support(WINNER, [fix("sunny_2", "sunny", (0.1, 0.1))])
     assert widen_gaussian(g, supported) is g and widen_gmm(m, supported) is m
+    # at the default vote weight (0, the folds' choice) the votes flag but do not widen
+    unwidened = assess_support(WINNER, lanes)
+    assert unwidened.extrapolated and unwidened.widened_by is None
+    assert widen_gaussian(g, unwidened) is g and widen_gmm(m, unwidened) is m
     wg, wm = widen_gaussian(g, flagged), widen_gmm(m, flagged)
     assert g.bounds is not None and wg.bounds is not None
     assert np.all(wg.bounds >= g.bounds - 1e-9) and wg.bounds[-1] > 2 * g.bounds[-1]
@@ -176,7 +180,7 @@ def test_votes_and_the_inlier_cue_together_keep_the_votes_shares() -> None:
     model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
     weak = inlier_evidence(model.data, "same_condition", 90)
     others = [fix("sunny_1", "sunny", (0.0, -4.5)), fix("snow_1", "snow", (0.2, -4.4))]
-    s = assess_support(WINNER, others, inliers=weak, offsets=LANES)
+    s = assess_support(WINNER, others, inliers=weak, offsets=LANES, vote_weight=1.0)
     assert s.widened_by == "votes+pair_offsets"
     w0, alts = alternatives(s)
     assert w0 == 0.0 and len(alts) == 2 + 3
@@ -251,7 +255,7 @@ def test_majority_of_right_place_votes_by_enumeration() -> None:
 def test_a_vote_widens_by_its_right_place_share() -> None:
     lane = weak_vote("sunny_1", "sunny", (0.1, -4.5), 0.2)
     half = TraversalFix("snow_1", "snow", np.array([0.2, -4.4]), 25, TIGHT, 0.0, None)
-    s = assess_support(WINNER, [lane, half], offsets=LANES)
+    s = assess_support(WINNER, [lane, half], offsets=LANES, vote_weight=1.0)
     assert s.widened_by == "votes"
     w0, alts = alternatives(s)
     r = s.votes[1].right_place  # sunny_1 (sorted by condition: snow, sunny)
