@@ -2,13 +2,15 @@
 ``bench/fix_throughput.py``'s rate is made of, measured without a proxy or load generator.
 
 One keep-alive client (``http.client``, a fraction of a millisecond per request) posts
-keyed fixes to one session one after another; the replica's and Redis's CPU time (from
+keyed fixes to one session one after another (``--clients N``: N such clients at once,
+each its own session and connection, as a proxy's connections interleave a replica's
+updates; the hand-offs between them cost CPU that one client does not see); the replica's and Redis's CPU time (from
 /proc) over the run, divided by the fixes, is the figure. CPU time, not wall time: it
 holds on a shared machine far better than latency does (contention still inflates it
 somewhat: cache misses, context switches). ``2 cores / (replica + Redis + proxy + load
 generator CPU per fix)`` is the throughput ceiling of two replicas on two idle cores.
 
-    .venv/bin/python bench/fix_cpu.py --map models/demo [--fixes 1500] [--repeat 3]
+    .venv/bin/python bench/fix_cpu.py --map models/demo [--fixes 1500] [--repeat 3] [--clients 4]
     .venv/bin/python bench/fix_cpu.py --map models/demo --code /path/to/other/checkout  # compare
 
 Loopback only; a few seconds per repeat plus the replica's start-up.
@@ -25,6 +27,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -63,7 +66,9 @@ def fix_body(k: int) -> dict[str, object]:
             "covariance": [[1.0, 0.0], [0.0, 1.0]], "heading": 0.0}  # fmt: skip
 
 
-def run(map_dir: Path, code: Path, fixes: int, repeat: int, workdir: Path) -> list[dict]:
+def run(
+    map_dir: Path, code: Path, fixes: int, repeat: int, workdir: Path, n_clients: int = 1
+) -> list[dict]:
     redis_port, port = free_port(), free_port()
     redis = subprocess.Popen(
         [shutil.which("redis-server") or "redis-server", "--port", str(redis_port),
@@ -90,27 +95,42 @@ def run(map_dir: Path, code: Path, fixes: int, repeat: int, workdir: Path) -> li
                 raise TimeoutError("replica not ready")
             time.sleep(0.2)
         k = 0
+        clients = [client, *(Client(port) for _ in range(n_clients - 1))]
         for _ in range(repeat):
-            status, body = client.request("POST", "/v1/sessions", {"vehicle_id": "fix-cpu"})
-            assert status == 201, body
-            sid = json.loads(body)["id"]
+            sids = []
+            for c in clients:
+                status, body = c.request("POST", "/v1/sessions", {"vehicle_id": "fix-cpu"})
+                assert status == 201, body
+                sids.append(json.loads(body)["id"])
 
-            def post(k: int, sid: str = sid) -> None:
-                status, body = client.request(
-                    "POST", f"/v1/sessions/{sid}/fixes", fix_body(k), f"k{k}"
-                )
+            def post(c: Client, sid: str, k: int) -> None:
+                status, body = c.request("POST", f"/v1/sessions/{sid}/fixes", fix_body(k), f"k{k}")
                 assert status == 200, body
 
-            for _ in range(WARM_UP):
-                k += 1
-                post(k)
+            def stream(i: int, first: int, n: int, sids: list[str] = sids) -> None:
+                for j in range(first, first + n):
+                    post(clients[i], sids[i], j)
+
+            def all_clients(n: int) -> None:
+                # each client its own session and connection, all at once: the replica
+                # interleaves their updates as it does under a proxy's load
+                nonlocal k
+                threads = [threading.Thread(target=stream, args=(i, k + 1, n))
+                           for i in range(len(clients))]  # fmt: skip
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    t.join()
+                k += n
+
+            all_clients(WARM_UP)
+            per_client = max(1, fixes // len(clients))
             r0, s0, w0 = cpu_s(replica.pid), cpu_s(redis.pid), time.perf_counter()
-            for _ in range(fixes):
-                k += 1
-                post(k)
+            all_clients(per_client)
             r1, s1, w1 = cpu_s(replica.pid), cpu_s(redis.pid), time.perf_counter()
-            rows.append({"replica_ms": 1000 * (r1 - r0) / fixes, "redis_ms": 1000 * (s1 - s0) / fixes,
-                         "wall_ms": 1000 * (w1 - w0) / fixes, "load": os.getloadavg()[0]})  # fmt: skip
+            n = per_client * len(clients)
+            rows.append({"replica_ms": 1000 * (r1 - r0) / n, "redis_ms": 1000 * (s1 - s0) / n,
+                         "wall_ms": 1000 * (w1 - w0) / n, "load": os.getloadavg()[0]})  # fmt: skip
             print(f"  {rows[-1]}", flush=True)
     finally:
         for proc in (replica, redis):
@@ -129,14 +149,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--map", type=Path, required=True)
     p.add_argument("--fixes", type=int, default=1500, help="per repeat, after 50 to warm up")
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument(
+        "--clients", type=int, default=1,
+        help="concurrent clients, each its own session and connection (the proxy's load)",
+    )  # fmt: skip
     p.add_argument("--code", type=Path, default=ROOT, help="the checkout whose app is measured")
     args = p.parse_args(argv)
     workdir = Path(tempfile.mkdtemp(prefix="credloc-fixcpu-"))
     try:
-        rows = run(args.map.resolve(), args.code.resolve(), args.fixes, args.repeat, workdir)
+        rows = run(
+            args.map.resolve(), args.code.resolve(), args.fixes, args.repeat, workdir, args.clients
+        )
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
-    print(f"\nkeyed fixes, one client, one replica on redis ({args.fixes} per repeat; "
+    print(f"\nkeyed fixes, {args.clients} client(s) at once, one replica on redis "
+          f"({args.fixes} per repeat; "
           f"code {args.code.resolve()})\n")  # fmt: skip
     print("| repeat | replica CPU ms/fix | Redis CPU ms/fix | wall ms/fix | load |")
     print("|---:|---:|---:|---:|---:|")
