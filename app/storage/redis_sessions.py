@@ -42,6 +42,7 @@ from app.storage.session_records import (
     SessionStoreUnavailable,
     bump,
     held_by_another,
+    json_text,
     page,
     replay_of,
     stamped,
@@ -405,13 +406,10 @@ class RedisSessionStore:
         (:data:`COMMIT`'s answer)."""
         entry = stamped(change, new, idem)
         keep = entry is not None and self.history_length > 0
-        compact = (",", ":")
-        reply = (
-            "" if idem is None else json.dumps(stored_reply(new, change, idem), separators=compact)
-        )
+        reply = "" if idem is None else json_text(stored_reply(new, change, idem))
         ikey = self._key(new.id) if idem is None else self._idem_key(new.id, idem.key)
         keys = (self._key(new.id), self._history_key(new.id), ikey)
-        args = (raw, new.to_json() if text is None else text, self.ttl_ms, json.dumps(entry, separators=compact) if keep else "",
+        args = (raw, new.to_json() if text is None else text, self.ttl_ms, json_text(entry) if keep else "",
                 self.history_length, reply, self._window_ms, *(message or ("", "")))  # fmt: skip
         # EVAL, not EVALSHA: Redis caches the compiled script by its digest, and a
         # restarted Redis (which forgot it) needs no NOSCRIPT round trip

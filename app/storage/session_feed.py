@@ -18,6 +18,8 @@ import threading
 from collections.abc import AsyncIterator
 from typing import Any, Protocol
 
+from app.storage.session_records import json_text
+
 log = logging.getLogger("credloc.feed")
 CHANNEL = "credloc:session-events:"
 QUEUE = 256  # events buffered per subscriber before it is told to re-read history
@@ -103,7 +105,7 @@ class RedisFeed:
     def message(self, session_id: str, event: dict[str, Any]) -> tuple[str, str]:
         """The channel and message :meth:`publish` sends (a Redis session store on the
         same server publishes it with the commit instead)."""
-        return CHANNEL + session_id, json.dumps(event)
+        return CHANNEL + session_id, json_text(event)
 
     def publish(self, session_id: str, event: dict[str, Any]) -> None:
         try:

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 import uuid
@@ -58,6 +59,19 @@ def test_update_bumps_revision(store) -> None:
     )
     assert new.revision == 1 and new.n_frames == 1
     assert store.get(r.id) == new
+
+
+def test_updates_of_a_non_ascii_record_compare_as_written(store) -> None:
+    """The record is written as UTF-8 (not ASCII escapes): the compare-and-set on the
+    record this replica wrote last still matches the stored bytes, update after update."""
+    r = replace(_record(), vehicle_id="vélo-ü-車")
+    store.create(r)
+    for _ in range(3):
+        store.update(r.id, lambda old: replace(old, n_frames=old.n_frames + 1))
+    got = store.get(r.id)
+    assert (got.revision, got.n_frames, got.vehicle_id) == (3, 3, "vélo-ü-車")
+    # Redis: no compare-and-set refused the remembered record (it would mark it shared)
+    assert r.id not in getattr(store, "_shared", set())
 
 
 def test_failed_update_writes_nothing(store) -> None:
@@ -152,6 +166,24 @@ def test_record_from_newer_format_is_refused() -> None:
     r = replace(_record(), format_version=99)
     with pytest.raises(SessionConflict, match="newer credloc"):
         SessionRecord.from_json(r.to_json())
+
+
+def test_record_json_gives_back_the_same_values() -> None:
+    """The record's JSON (pydantic_core's encoder) reads back as written: floats to the
+    last bit, NaN and infinities, non-ASCII text, and a lone surrogate (which that
+    encoder refuses) through json.dumps."""
+    floats = [0.1, 1 / 3, -0.0, 1e-9, 1e16, 2.5e-310, 1.7976931348623157e308, 123456789.123]
+    odd = [math.nan, math.inf, -math.inf]
+    for vehicle in ("car-1", "vélo-ü", "bad-\ud800"):
+        r = replace(
+            _record(), vehicle_id=vehicle, state={"cov": floats, "odd": odd, "n": [1, None]}
+        )
+        back = SessionRecord.from_json(r.to_json())
+        assert back.vehicle_id == vehicle
+        assert (
+            back.state is not None and back.state["cov"] == floats and back.state["n"] == [1, None]
+        )
+        assert [repr(v) for v in back.state["odd"]] == ["nan", "inf", "-inf"]
 
 
 def test_store_spec() -> None:
