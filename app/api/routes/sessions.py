@@ -33,6 +33,7 @@ from app.api.uploads import IMAGE_RULE, locate_checked, read_image, require_mult
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
 from app.services.fixes import DEFAULT_LEVELS
+from app.services.sessions import SessionService
 from app.storage.sessions import Committed, Idempotency, SessionRecord
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
@@ -151,12 +152,14 @@ def reply_of(done: Committed, request: Request, response: Response | None) -> di
 async def post_fix(
     session_id: str,
     fix: FixIn,
-    sessions: SessionsDep,
     request: Request,
     response: Response,
     idempotency_key: IdempotencyKeyHeader = None,
 ) -> Any:
     """Fuse a fix computed elsewhere (position + covariance and/or mixture)."""
+    # the busiest route: the service read here, not through SessionsDep (each dependency
+    # is a sub-solve of FastAPI's per request)
+    sessions: SessionService = request.app.state.sessions
     m = measurement_of(fix)
     odo = odometry_of(fix.odometry, fix.timestamp)
     fix_info = {"kind": "client", "position": {"x": fix.position.x, "y": fix.position.y}}
