@@ -7,7 +7,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import Depends, FastAPI
+from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
@@ -15,7 +15,7 @@ from app import __version__
 from app.api.errors import install_error_handlers
 from app.api.metrics import Metrics, install_metrics
 from app.api.openapi import complete_openapi
-from app.api.query_params import reject_unknown_query
+from app.api.query_params import QueryCheckedRoute
 from app.api.ratelimit import Limit, RateLimiter, RateLimitMiddleware
 from app.api.routes import (
     admin,
@@ -78,8 +78,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store.close()
             feed.close()
 
-    app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan,
-                  dependencies=[Depends(reject_unknown_query)])  # fmt: skip
+    app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan)
+    app.router.route_class = QueryCheckedRoute  # routes added on the app (the console's)
     app.state.settings = settings
     app.state.runtime = None
     app.state.metrics = Metrics()

@@ -131,3 +131,25 @@ def test_an_unknown_query_parameter_is_refused(
     assert [d["loc"] for d in err["detail"]] == [["query", u] for u in unknown]
     ok = "?limit=5" if path == "/v1/sessions" else "?after_revision=0"
     assert client.get(path.format(sid=sid) + ok, headers=auth).status_code == 200
+
+
+def test_every_route_with_query_parameters_checks_them(client: TestClient) -> None:
+    """The check is the route class's (``QueryCheckedRoute``), not a dependency: every
+    route that declares query parameters, on any router, must be one."""
+    from fastapi.routing import APIRoute
+
+    from app.api.query_params import QueryCheckedRoute, query_names
+
+    def routes(rs: list) -> list:
+        out = []
+        for r in rs:
+            inner = getattr(r, "original_router", None)
+            out += routes(inner.routes) if inner is not None else [r]
+        return out
+
+    api = [r for r in routes(client.app.routes) if isinstance(r, APIRoute)]  # type: ignore[attr-defined]
+    with_query = [r for r in api if query_names(r.dependant)]
+    assert len(with_query) >= 3  # sessions list, history, events
+    assert all(isinstance(r, QueryCheckedRoute) for r in with_query), [
+        r.path for r in with_query if not isinstance(r, QueryCheckedRoute)
+    ]

@@ -13,6 +13,7 @@ from starlette.concurrency import run_in_threadpool
 from app.api.auth import AdminDep
 from app.api.deps import RuntimeDep, SettingsDep
 from app.api.errors import ApiError
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import (
     JobAccepted,
     JobList,
@@ -28,7 +29,7 @@ from app.services.runtime import MapRuntime
 from app.storage.jobs import JobStoreUnavailable
 from app.storage.map_versions import list_map_versions
 
-router = APIRouter(prefix="/v1/admin", tags=["admin"])
+router = APIRouter(prefix="/v1/admin", tags=["admin"], route_class=QueryCheckedRoute)
 
 AUTH = (401, 403)
 

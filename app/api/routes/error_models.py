@@ -10,10 +10,11 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep
 from app.api.errors import ApiError
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import ErrorModelsOut, VersionDetailOut, error_responses
 from app.services import calibration_views
 
-router = APIRouter(prefix="/v1/error-models", tags=["error models"])
+router = APIRouter(prefix="/v1/error-models", tags=["error models"], route_class=QueryCheckedRoute)
 
 
 @router.get("", response_model=ErrorModelsOut, responses=error_responses(503))

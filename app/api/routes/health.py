@@ -9,9 +9,10 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import HealthOut, MapInfoOut, ReadyOut, error_responses
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=QueryCheckedRoute)
 
 
 @router.get("/healthz", response_model=HealthOut)

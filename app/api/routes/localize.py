@@ -8,6 +8,7 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep, SettingsDep
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import LocalizeOut, error_responses
 from app.api.uploads import (
     IMAGE_RULE,
@@ -19,7 +20,7 @@ from app.api.uploads import (
 from app.domain.geo import enu_to_geodetic
 from app.services.fixes import DEFAULT_LEVELS, inliers_dict, located_to_dict
 
-router = APIRouter(tags=["localize"])
+router = APIRouter(tags=["localize"], route_class=QueryCheckedRoute)
 
 EXAMPLE = {
     "status": "ok", "reason": None, "traversal": "sunny_2", "image_id": "000412",

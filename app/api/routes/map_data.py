@@ -9,10 +9,11 @@ from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RuntimeDep
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import KeypointsOut, MapTracksOut, error_responses
 from app.services import map_views
 
-router = APIRouter(prefix="/v1/map", tags=["map"])
+router = APIRouter(prefix="/v1/map", tags=["map"], route_class=QueryCheckedRoute)
 IMAGE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png"}
 
 

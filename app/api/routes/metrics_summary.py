@@ -10,9 +10,10 @@ from typing import Any
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import MetricsSummaryOut
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=QueryCheckedRoute)
 
 
 def bucket_quantile(q: float, buckets: list[tuple[float, float]]) -> float | None:

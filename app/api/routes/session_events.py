@@ -16,11 +16,12 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.auth import AdminDep
 from app.api.deps import SessionsDep
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import SessionEvent, SessionsOut, error_responses
 from app.domain.errors import CredlocError
 from app.storage.session_feed import GAP
 
-router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"], route_class=QueryCheckedRoute)
 KEEPALIVE_S = 15.0
 # An event stream is described per event, as OpenAPI 3.2's itemSchema does (3.1 has no
 # field for it; Schemathesis reads itemSchema in 3.1 too, and `schema` beside it as the

@@ -18,6 +18,7 @@ from app.api.idempotency import (
     fix_idempotency,
     frame_idempotency,
 )
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import IN_PROGRESS_409, HistoryOut, SessionOut, UpdateOut, error_responses
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
@@ -36,7 +37,7 @@ from app.services.fixes import DEFAULT_LEVELS
 from app.services.sessions import SessionService
 from app.storage.sessions import Committed, Idempotency, SessionRecord
 
-router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"], route_class=QueryCheckedRoute)
 
 
 def session_out(record: SessionRecord) -> dict[str, Any]:

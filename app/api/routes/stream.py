@@ -26,13 +26,14 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import ApiError, error_body
 from app.api.idempotency import KeyText, frame_idempotency
+from app.api.query_params import QueryCheckedRoute
 from app.api.ratelimit import limited_body
 from app.api.routes.sessions import odometry_of, process_frame
 from app.api.schemas import OdometryIn, Timestamp
 from app.domain.errors import CredlocError
 from app.storage.sessions import SessionStoreUnavailable
 
-router = APIRouter()
+router = APIRouter(route_class=QueryCheckedRoute)
 log = logging.getLogger("credloc.stream")
 
 
