@@ -9,7 +9,8 @@ Two layouts are understood:
   point), and optionally ``heading`` (rad, CCW from east; derived from the track when
   absent), ``timestamp`` (s; derived from the track at a nominal speed when absent),
   ``condition`` (else ``--condition``, else ``unknown``), ``image_id`` (else the file
-  stem).
+  stem), and ``speed`` (m/s) / ``yaw_rate`` (rad/s) as ground-truth kinematics (kept in
+  the traversal's table when given; a column given must be filled on every row).
 * **Gardens Point** (``credloc import gardens-point SRC BUNDLE``): SRC holds
   ``poses.csv`` with ``traversal,image,place_id,x_m,y_m,heading_rad,condition``.
 
@@ -49,6 +50,11 @@ class _Row:
     heading: float | None
     timestamp: float | None
     condition: str | None
+    speed: float | None = None
+    yaw_rate: float | None = None
+
+
+KINEMATICS_COLUMNS = ("speed", "yaw_rate")
 
 
 def _read_rows(path: Path) -> tuple[list[str], list[dict[str, str]]]:
@@ -103,8 +109,10 @@ def _parse_generic(path: Path) -> tuple[list[_Row], bool]:
     if missing:
         hint = " (positions need x,y in metres or lat,lon in degrees)" if "image" in header else ""
         raise ImportErrorDetail(f"{path}: missing columns {missing}{hint}")
+    kinematics = [c for c in KINEMATICS_COLUMNS if c in header]
     rows: list[_Row] = []
     for lineno, r in enumerate(raw_rows, start=2):
+        kin = {c: _number(path, lineno, c, r.get(c)) for c in kinematics}
         image = (r.get("image") or "").strip()
         if not image:
             raise ImportErrorDetail(f"{path}, row {lineno}: column 'image' is empty")
@@ -120,6 +128,7 @@ def _parse_generic(path: Path) -> tuple[list[_Row], bool]:
                 heading=_number(path, lineno, "heading", r.get("heading"), optional=True),
                 timestamp=_number(path, lineno, "timestamp", r.get("timestamp"), optional=True),
                 condition=(r.get("condition") or "").strip() or None,
+                **kin,
             )
         )
     if not rows:
@@ -259,6 +268,11 @@ def _traversal(
         x=xy[:, 0].copy(),
         y=xy[:, 1].copy(),
         heading=heading,
+        **{
+            c: np.array([getattr(r, c) for r in rows], dtype=np.float64)
+            for c in KINEMATICS_COLUMNS
+            if getattr(rows[0], c) is not None
+        },
     )
     return table, _images(folder, rows, csv_path)
 

@@ -126,3 +126,22 @@ def test_gardens_point_import(gardens_point_dir: Path, tmp_path: Path) -> None:
     # same place, same position in every traversal (the dataset's ground truth)
     np.testing.assert_array_equal(t.positions, b.table("day_left").positions)
     assert np.all(np.diff(t.timestamp) > 0)
+
+
+def test_generic_keeps_ground_truth_kinematics(tmp_path: Path) -> None:
+    rows = [dict(r, speed=2.0 + i, yaw_rate=0.1 * i) for i, r in enumerate(_rows_xy())]
+    _write_traversal(tmp_path / "src", "t1", rows)
+    import_csv(tmp_path / "src", tmp_path / "out")
+    t = open_bundle(tmp_path / "out").table("t1")  # read back from the stored table
+    np.testing.assert_allclose(t.speed, [2.0, 3.0, 4.0])
+    np.testing.assert_allclose(t.yaw_rate, [0.0, 0.1, 0.2])
+    _write_traversal(tmp_path / "plain", "t1", _rows_xy())
+    plain = import_csv(tmp_path / "plain", tmp_path / "out2").table("t1")
+    assert plain.speed is None and plain.yaw_rate is None
+
+
+def test_a_kinematics_column_must_be_filled(tmp_path: Path) -> None:
+    rows = [dict(r, speed="" if i == 1 else 1.0) for i, r in enumerate(_rows_xy())]
+    _write_traversal(tmp_path / "src", "t1", rows)
+    with pytest.raises(ImportErrorDetail, match=r"row 3: column 'speed' is empty"):
+        import_csv(tmp_path / "src", tmp_path / "out")
