@@ -96,6 +96,7 @@ def run(
             time.sleep(0.2)
         k = 0
         clients = [client, *(Client(port) for _ in range(n_clients - 1))]
+        latencies: list[float] = []  # of the measured fixes, s
         for _ in range(repeat):
             sids = []
             for c in clients:
@@ -104,7 +105,9 @@ def run(
                 sids.append(json.loads(body)["id"])
 
             def post(c: Client, sid: str, k: int) -> None:
+                t = time.perf_counter()
                 status, body = c.request("POST", f"/v1/sessions/{sid}/fixes", fix_body(k), f"k{k}")
+                latencies.append(time.perf_counter() - t)
                 assert status == 200, body
 
             def stream(i: int, first: int, n: int, sids: list[str] = sids) -> None:
@@ -125,12 +128,16 @@ def run(
 
             all_clients(WARM_UP)
             per_client = max(1, fixes // len(clients))
+            latencies.clear()
             r0, s0, w0 = cpu_s(replica.pid), cpu_s(redis.pid), time.perf_counter()
             all_clients(per_client)
             r1, s1, w1 = cpu_s(replica.pid), cpu_s(redis.pid), time.perf_counter()
             n = per_client * len(clients)
             rows.append({"replica_ms": 1000 * (r1 - r0) / n, "redis_ms": 1000 * (s1 - s0) / n,
-                         "wall_ms": 1000 * (w1 - w0) / n, "load": os.getloadavg()[0]})  # fmt: skip
+                         "wall_ms": 1000 * (w1 - w0) / n, "load": os.getloadavg()[0],
+                         "p50_ms": 1000 * statistics.quantiles(latencies, n=100)[49],
+                         "p99_ms": 1000 * statistics.quantiles(latencies, n=100)[98],
+                         "max_ms": 1000 * max(latencies)})  # fmt: skip
             print(f"  {rows[-1]}", flush=True)
     finally:
         for proc in (replica, redis):
@@ -165,11 +172,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"\nkeyed fixes, {args.clients} client(s) at once, one replica on redis "
           f"({args.fixes} per repeat; "
           f"code {args.code.resolve()})\n")  # fmt: skip
-    print("| repeat | replica CPU ms/fix | Redis CPU ms/fix | wall ms/fix | load |")
-    print("|---:|---:|---:|---:|---:|")
+    print(
+        "| repeat | replica CPU ms/fix | Redis CPU ms/fix | wall ms/fix | "
+        "latency p50 / p99 / max ms | load |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|")
     for i, r in enumerate(rows, 1):
         print(
-            f"| {i} | {r['replica_ms']:.2f} | {r['redis_ms']:.2f} | {r['wall_ms']:.2f} | {r['load']:.1f} |"
+            f"| {i} | {r['replica_ms']:.2f} | {r['redis_ms']:.2f} | {r['wall_ms']:.2f} | "
+            f"{r['p50_ms']:.1f} / {r['p99_ms']:.1f} / {r['max_ms']:.0f} | {r['load']:.1f} |"
         )
     med = {k: statistics.median(r[k] for r in rows) for k in ("replica_ms", "redis_ms")}
     print(f"\nmedian: replica {med['replica_ms']:.2f} ms + Redis {med['redis_ms']:.2f} ms per fix")
