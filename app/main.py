@@ -34,7 +34,7 @@ from app.config import Settings, get_settings
 from app.domain.imageio import ImageLimits
 from app.services.localizer import LocalizerConfig
 from app.services.rebuild import JobManager, cli_command, map_scope
-from app.services.runtime import MapRuntime
+from app.services.runtime import MapRuntime, settle_heap
 from app.services.sessions import SessionDefaults, SessionService
 from app.storage.jobs import make_job_store
 from app.storage.session_feed import make_session_feed
@@ -69,6 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             cli_command(runtime.root, settings.dask_scheduler),
             lambda result: runtime.adopt_rebuild(result.get("version")),
         )
+        settle_heap()  # the map loaded: out of the full collections' way
         try:
             yield
         finally:

@@ -13,6 +13,7 @@ thread while the old one keeps serving.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -29,6 +30,21 @@ from app.storage.map_versions import MapVersion, legacy_map_version, load_map_ve
 from app.storage.model_versions import ErrorModelStore
 
 log = logging.getLogger("credloc.runtime")
+
+
+def settle_heap() -> None:
+    """Put what is alive now (the served map and models: ~330k tracked objects on the
+    demo map) out of the cyclic garbage collector's way (``gc.freeze``).
+
+    A full collection traversed them all: a pause of 140-220 ms of every request in
+    flight, every few thousand session updates, which was the tail of the fix latency
+    (p99 ~60 ms from one client whose p50 is 2.5 ms). Frozen objects are still freed
+    when their last reference goes; only cyclic garbage among them would stay, so a
+    version swap unfreezes and collects first (the version given up is collected,
+    one such pause per swap) before freezing the new one."""
+    gc.unfreeze()
+    gc.collect()
+    gc.freeze()
 
 
 def map_version_of(bundle: MapBundle, models: ErrorModelSet | None) -> MapVersion:
@@ -107,7 +123,8 @@ class MapRuntime:
             self._marker = marker
             log.info("serving map version %s with error models %s", served.map_version,
                      served.models.version)  # fmt: skip
-            return served.models
+        settle_heap()  # the old version collected, the new one frozen
+        return served.models
 
     def adopt_rebuild(self, version: str | None) -> bool:
         """Serve a version this replica just rebuilt, unless it is pinned to another.
