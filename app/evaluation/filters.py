@@ -59,6 +59,7 @@ from app.pipeline.modelbuild import (
     fit_models,
 )
 from app.pipeline.support import run_support
+from app.services.localizer import FUSION_MIN_INLIERS
 from app.storage.bundle import open_bundle
 
 log = logging.getLogger("credloc.eval_filters")
@@ -377,7 +378,12 @@ class FilterEvaluation:
         paper: bool = False,
         config: ErrorModelConfig | None = None,
         pair_stride: int = 1,
+        fusion_floor: int | None = None,
     ) -> FilterEvaluation:
+        """``fusion_floor``: fixes from this n_kpm on, the localizer's turned-down
+        candidates too (None: the mode's, ``FUSION_MIN_INLIERS`` in the product mode,
+        the localizer's floor alone in the paper's); the error models are fitted on the
+        same fixes."""
         bundle = open_bundle(bundle_root, require=("features", "index"))
         unknown = [q for q in queries if q not in bundle.traversal_names()]
         if unknown:
@@ -388,6 +394,9 @@ class FilterEvaluation:
         if len(database) < 2:
             raise ValueError("need at least two database traversals besides the queries")
         ws = Workspace.open(bundle, list(database) + list(queries), stride=pair_stride)
+        ws.fusion_floor = (
+            (None if paper else FUSION_MIN_INLIERS) if fusion_floor is None else fusion_floor
+        )
         config = mode_error_model_config(config or ErrorModelConfig(), paper)
         models = fit_models(ws.pair_records(database, source=config.records), config, database,
                             pairs=ws.pair_records(database, source="pairs"))  # fmt: skip
@@ -442,18 +451,22 @@ def evaluate_filters(
     reject_outliers: bool | None = None,
     restart_after: int | None = None,
     paper: bool = False,
+    fusion_floor: int | None = None,
 ) -> dict[str, Any]:
     """``credloc evaluate filters``: the four methods on each held-out query traversal.
 
     ``paper`` False (the default) runs what a session gets: the product defaults of the
     run's motion preset (``filters.config.PRODUCT_DEFAULTS``: gate on, its restart) and
-    the Gaussian model's right-place R with the wrong-place probability beside it.
+    the Gaussian model's right-place R with the wrong-place probability beside it,
+    and the localizer's turned-down candidates from ``FUSION_MIN_INLIERS`` on as fixes
+    (weak fixes; the error models fitted on the same; sessions do not take them yet).
     ``paper`` True runs the paper's Table II settings: every fix fused (the restart
     on, ``RESTART_AFTER``) and an R that covers the wrong places. ``reject_outliers``
     (the chi-square gate: fixes failing the NIS test are not fused) and
     ``restart_after`` K (restart from the fix that makes K in a row fail the gate; 0:
-    never) override the mode's."""
-    ev = FilterEvaluation.open(bundle_root, queries, paper, config, pair_stride)
+    never) override the mode's; ``fusion_floor`` the n_kpm from which a no-fix's
+    turned-down candidate is a fix (``FilterEvaluation.open``)."""
+    ev = FilterEvaluation.open(bundle_root, queries, paper, config, pair_stride, fusion_floor)
     report: dict[str, Any] = {}
     tracks: dict[str, tuple[QueryRun, list[FilterRun]]] = {}
     for q in queries:
@@ -472,7 +485,10 @@ def evaluate_filters(
             report[q]["measurement"]["extrapolated_fraction"] = (
                 float(np.mean([v.extrapolated for v in support.values()])) if support else None
             )
+            floor = ev.ws.localizer_floor  # fixes below it: turned-down candidates
+            report[q]["measurement"]["weak_fixes"] = int(np.sum(run.ok & (run.n_kpm < floor)))
             report[q]["settings"] = _settings_of(spf_cfg, motion_preset_name(run))
+            report[q]["settings"]["fusion_min_inliers"] = ev.ws.fusion_floor
         tracks[q] = (run, runs)
     if out_dir is not None:
         from app.evaluation.filter_report import write_filter_artifacts

@@ -24,7 +24,7 @@ import json
 import logging
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -355,3 +355,80 @@ def query_run(
     run = run_from_results(localizer.bundle, query, database, results, bad[rows], rows=rows)
     run.save(path)
     return run
+
+
+# -- weak fixes: a no-fix frame's best verified candidate below the localizer's floor ---
+WEAK_FORMAT_VERSION = 1
+
+
+def weak_path(cache_dir: Path, bundle: MapBundle, query: str, db: str, stride: int = 1) -> Path:
+    """Where a pair run's weak candidates are cached (beside the pair run itself)."""
+    return pair_path(cache_dir, bundle, query, db, stride).with_name(
+        "weak__" + pair_path(cache_dir, bundle, query, db, stride).name.removeprefix("pair__")
+    )
+
+
+@dataclass(frozen=True)
+class WeakCandidates:
+    """Per frame of a pair run, the best verified candidate of a ``no_fix`` frame (the one
+    the localizer's floor turned down): position, matched heading and traversal; NaN /
+    "" where the frame has a fix or no verified candidate at all. n_kpm is the run's."""
+
+    fix_xy: npt.NDArray[np.float64]  # (N, 2)
+    match_heading: npt.NDArray[np.float64]
+    match_traversal: npt.NDArray[np.str_]
+    n_kpm: npt.NDArray[np.int64]
+    min_kpm: int = 1  # frames of the run below this n_kpm were not matched again
+
+    def save(self, path: Path) -> None:
+        arrays = dict(format_version=WEAK_FORMAT_VERSION, fix_xy=self.fix_xy,
+                      match_heading=self.match_heading, match_traversal=self.match_traversal,
+                      n_kpm=self.n_kpm, min_kpm=self.min_kpm)  # fmt: skip
+        atomic_write(path, lambda fh: np.savez(fh, **cast(dict[str, Any], arrays)))
+
+    @classmethod
+    def load(cls, path: Path) -> WeakCandidates:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["format_version"]) != WEAK_FORMAT_VERSION:
+                raise ValueError(f"{path}: weak candidates format {int(z['format_version'])}")
+            return cls(z["fix_xy"], z["match_heading"], z["match_traversal"], z["n_kpm"],
+                       int(z["min_kpm"]))  # fmt: skip
+
+
+def weak_candidates(
+    localizer: Localizer, run: QueryRun, query: str, db: str, stride: int = 1, workers: int = 2,
+    min_kpm: int = 1,
+) -> WeakCandidates:  # fmt: skip
+    """Localize ``run``'s no-fix frames whose best candidate has n_kpm >= ``min_kpm``
+    again with ``localizer`` (built with ``min_inliers=0``, so its winner is the
+    candidate the floor turned down): only those frames are matched, with the stored
+    features, as the pair run matched them."""
+    if localizer.config.inlier_floor != 0:
+        raise ValueError("weak candidates need a localizer with min_inliers=0")
+    n = len(run.status)
+    xy = np.full((n, 2), np.nan)
+    heading = np.full(n, np.nan)
+    trav = np.full(n, "", dtype=object)
+    frames = np.flatnonzero(~run.ok & (run.n_kpm >= max(1, min_kpm)))
+    rows = frames * stride  # pair-run frame k is table row k * stride
+    results = _localize_stored_all(localizer, query, [db], workers, rows)
+    for k, r in zip(frames, results, strict=True):
+        if r.winner is not None and r.winner.n_kpm > 0:
+            xy[k], heading[k], trav[k] = r.winner.pose.xy, r.winner.pose.heading, r.winner.traversal
+    return WeakCandidates(xy, heading, trav.astype(np.str_), run.n_kpm.copy(), max(1, min_kpm))
+
+
+def with_weak_fixes(run: QueryRun, weak: WeakCandidates, floor: int) -> QueryRun:
+    """``run`` with every no-fix frame whose turned-down candidate has n_kpm >= ``floor``
+    answered as a fix (what a localizer with that floor answers; the error model's
+    bins of such n_kpm must have been fitted on records at the same floor)."""
+    if floor < weak.min_kpm:
+        raise ValueError(f"weak candidates cover n_kpm >= {weak.min_kpm}, not {floor}")
+    take = ~run.ok & ~np.isnan(weak.fix_xy[:, 0]) & (run.n_kpm >= floor)
+    if not take.any():
+        return run
+    status = np.where(take, "ok", run.status).astype(run.status.dtype)
+    fix = np.where(take[:, None], weak.fix_xy, run.fix_xy)
+    trav = np.where(take, weak.match_traversal, run.match_traversal).astype(np.str_)
+    heading = np.where(take, weak.match_heading, run.match_heading)
+    return replace(run, status=status, fix_xy=fix, match_traversal=trav, match_heading=heading)

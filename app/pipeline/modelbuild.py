@@ -39,13 +39,17 @@ from app.domain.threads import single_threaded
 from app.pipeline.cluster import BatchCluster, Progress, Task, batch_cluster, task_key
 from app.pipeline.crossval import (
     QueryRun,
+    WeakCandidates,
     collect_records,
     pair_path,
     pair_run,
     query_run,
     records_key,
     traversal_conditions,
+    weak_candidates,
+    weak_path,
     winner_run,
+    with_weak_fixes,
 )
 from app.pipeline.pairs import PAIR_CHUNK_ROWS, compute_pairs
 from app.pipeline.support import RunSupport, run_support, served_scores
@@ -132,7 +136,12 @@ class Workspace:
     traversals: list[str]
     workers: int = 2
     stride: int = 1  # pair records (and self-check runs) use every stride-th query frame
+    # below the localizer's floor, no-fix frames whose best verified candidate reaches
+    # this n_kpm are fixes too (the product's fusion floor, ``FUSION_MIN_INLIERS``);
+    # None: the localizer's answers as they are (the paper's mode, the build)
+    fusion_floor: int | None = None
     _localizer: Localizer | None = None
+    _weak_localizer: Localizer | None = None
 
     @classmethod
     def open(
@@ -158,12 +167,39 @@ class Workspace:
         return traversal_conditions(self.bundle)
 
     def pair(self, query: str, db: str, stride: int | None = None) -> QueryRun:
-        """The pair run of query against db alone: from the cache, else matched here."""
+        """The pair run of query against db alone: from the cache, else matched here;
+        with ``fusion_floor``, its turned-down candidates from that floor as fixes."""
         stride = self.stride if stride is None else stride
         path = pair_path(self.cache_dir, self.bundle, query, db, stride)
         if path.is_file():
-            return QueryRun.load(path)
-        return pair_run(self.localizer, self.cache_dir, query, db, self.workers, stride)
+            run = QueryRun.load(path)
+        else:
+            run = pair_run(self.localizer, self.cache_dir, query, db, self.workers, stride)
+        if self.fusion_floor is None or self.fusion_floor >= self.localizer_floor:
+            return run
+        return with_weak_fixes(run, self.weak(query, db, stride, run), self.fusion_floor)
+
+    @property
+    def localizer_floor(self) -> int:
+        return LocalizerConfig().inlier_floor
+
+    def weak(self, query: str, db: str, stride: int, run: QueryRun) -> WeakCandidates:
+        """The candidates the localizer's floor turned down in a pair run (cached beside
+        it; only the run's no-fix frames are matched again)."""
+        assert self.fusion_floor is not None
+        path = weak_path(self.cache_dir, self.bundle, query, db, stride)
+        if path.is_file():
+            cached = WeakCandidates.load(path)
+            if cached.min_kpm <= self.fusion_floor:
+                return cached
+        if self._weak_localizer is None:
+            self._weak_localizer = Localizer.from_bundle(
+                self.bundle, traversals=self.traversals, config=LocalizerConfig(min_inliers=0)
+            )
+        weak = weak_candidates(self._weak_localizer, run, query, db, stride, self.workers,
+                               self.fusion_floor)  # fmt: skip
+        weak.save(path)
+        return weak
 
     def pair_records(
         self, traversals: Sequence[str], progress: Progress | None = None, source: str = "pairs"

@@ -53,6 +53,19 @@ from app.storage.globals import load_global_descriptors, load_index, load_vocabu
 # that upper tail. True same-place pairs reach it 74 % of the time; the rest are weak
 # night/day pairs, reported as no_fix rather than as confident fixes.
 DEFAULT_MIN_INLIERS = 24
+# The floor from which the filters take a fix (`evaluate filters`' product mode; the
+# floor above is a single answer's: it keeps chance matches out of an answer that
+# stands alone). A filter needs no such floor: the error model's bins for those n_kpm,
+# fitted on records at the same floor, carry their wrong-place probability, which the
+# filters' robust updates weigh. Of the best candidates the 24 floor turned down on
+# Gardens Point with 14 <= n_kpm < 24, 167 of 215 (78 %) were within 10 m of the truth.
+# Chosen by cross-validation over the Gardens Point traversals (each fold's floor the
+# one with the lowest d_err of the two model filters on the other two folds: 14, 16,
+# 14; 14 has the lowest score over all three, 16 is 0.003 m behind):
+# bench/fusion_floor_cv.py, docs/filters.md "Weak fixes".
+# Not yet served: a map's models are fitted at the localizer's floor (build-error-models),
+# and fusing weak fixes with bins fitted without them would not be honest.
+FUSION_MIN_INLIERS = 14
 
 
 @dataclass(frozen=True, slots=True)

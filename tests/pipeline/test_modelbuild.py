@@ -117,6 +117,7 @@ def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path
 
 def _product(preset: str) -> dict[str, object]:
     from app.domain.filters import PRODUCT_DEFAULTS, product_config
+    from app.services.localizer import FUSION_MIN_INLIERS
 
     c = product_config(preset)
     return {"gate_level": c.gate_level, "reject_outliers": c.reject_outliers,
@@ -124,7 +125,8 @@ def _product(preset: str) -> dict[str, object]:
             "noise_scale": PRODUCT_DEFAULTS[preset].noise_scale,
             "gsf_centre_mixture": PRODUCT_DEFAULTS[preset].centre_mixture,
             "heading_std": c.heading_std, "yaw_rate_time_constant": c.yaw_rate_time_constant,
-            "speed_time_constant": c.speed_time_constant}  # fmt: skip
+            "speed_time_constant": c.speed_time_constant,
+            "fusion_min_inliers": FUSION_MIN_INLIERS}  # fmt: skip
 
 
 def test_evaluate_filters_paper_mode_fuses_every_fix(tiny: Path) -> None:
@@ -135,6 +137,7 @@ def test_evaluate_filters_paper_mode_fuses_every_fix(tiny: Path) -> None:
     gated = evaluate_filters(tiny, [query], paper=True, reject_outliers=True)[query]
     assert "settings" not in paper  # the paper's output keeps today's keys only
     assert "extrapolated_fraction" not in paper["measurement"]  # no support flag there
+    assert "weak_fixes" not in paper["measurement"]  # nor fixes below the localizer's floor
     for name in METHOD_NAMES:
         assert paper[name]["n_rejected"] == 0
         assert 0 <= gated[name]["n_rejected"] < gated["measurement"]["n_frames"]
