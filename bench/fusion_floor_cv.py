@@ -12,8 +12,13 @@ would reward a floor for worse fixes: the score is d_err itself. The default is 
 floor with the lowest score over all folds. Prints the grid and the choices
 (markdown); ``--out`` writes them as JSON.
 
+``--place-blocks N`` also leaves places out: the frames of each fold are cut into
+blocks of N consecutive places, and for each (fold, block) the floor is chosen on the
+frames of the *other* folds' *other* blocks (mean per-frame error of the two model
+filters), then read on the held-out (fold, block) beside its fixes' mean there.
+
     .venv/bin/python bench/fusion_floor_cv.py BUNDLE:QUERY [BUNDLE:QUERY ...] \
-        [--floors 24,22,20,18,16,14,12,10] [--out cv.json]
+        [--floors 24,22,20,18,16,14,12,10] [--place-blocks 30] [--out cv.json]
 
 Gardens Point folds are the held-out copies ``bench/report_gardens_point.py`` builds
 (``--work``/heldout_<traversal>); the first run matches the no-fix frames again (their
@@ -27,7 +32,17 @@ import json
 from pathlib import Path
 from typing import Any
 
-from app.evaluation.filters import evaluate_filters
+import numpy as np
+
+from app.domain.filters import PRODUCT_DEFAULTS
+from app.evaluation.filters import (
+    FilterEvaluation,
+    evaluate_filters,
+    filter_settings,
+    frame_support,
+    motion_preset_name,
+    run_filter,
+)
 from app.services.localizer import DEFAULT_MIN_INLIERS
 
 METHODS = ("baseline+spf", "gaussian+spf", "baseline+gsf", "gmm+gsf")
@@ -53,6 +68,64 @@ def fold_grid(bundle: Path, query: str, floors: list[int]) -> dict[str, Any]:
     return out
 
 
+def frame_errors(bundle: Path, query: str, floor: int) -> dict[str, Any]:
+    """Per frame, the two model filters' posterior error and the fix's (NaN: no fix or
+    not scored), as ``evaluate filters`` runs them in product mode at ``floor``."""
+    ev = FilterEvaluation.open(bundle, [query], fusion_floor=floor)
+    run, est = ev.query(query)
+    support = frame_support(ev.ws, run, ev.models, query, ev.database, list(est))
+    cfg = filter_settings(run, False, None, None)
+    centre = PRODUCT_DEFAULTS[motion_preset_name(run)].centre_mixture
+    out: dict[str, Any] = {}
+    for noise, gsf, name in ev.specs(query, run, est, cfg, MODEL_METHODS, support=support):
+        r = run_filter(run, noise, cfg, gsf, name, centre_mixture=centre)
+        out[name] = np.linalg.norm(r.mean_xy - run.true_xy, axis=1)
+    fix = np.linalg.norm(run.fix_xy - run.true_xy, axis=1)
+    out["fixes"] = np.where(run.ok, fix, np.nan)
+    return out
+
+
+def place_block_cv(folds: list[tuple[Path, str]], floors: list[int], size: int) -> dict[str, Any]:
+    """Leave one (fold, block of ``size`` places) out; choose on the other folds' other
+    blocks. A frame's place is its row (Gardens Point: one frame per place)."""
+    errs = {q: {f: frame_errors(root, q, f) for f in floors} for root, q in folds}
+    rows: list[dict[str, Any]] = []
+    for q in errs:
+        n = len(errs[q][floors[0]]["fixes"])
+        for b in range(0, n, size):
+            block = (b, b + size)
+            others = [o for o in errs if o != q]
+
+            def train(f: int, block: tuple[int, int] = block, others: list[str] = others) -> float:
+                return sum(_mean_error(errs[o][f], block, inside=False) for o in others)
+
+            best = min(floors, key=lambda f: (train(f), -f))
+            e = errs[q][best]
+            sel = slice(b, b + size)
+            rows.append({"fold": q, "places": f"{b}-{min(b + size, n) - 1}", "floor": best,
+                         **{m: float(np.nanmean(e[m][sel])) for m in MODEL_METHODS},
+                         "at_24": {m: float(np.nanmean(errs[q][max(floors)][m][sel]))
+                                   for m in MODEL_METHODS},
+                         "fixes": float(np.nanmean(e["fixes"][sel]))})  # fmt: skip
+    print(f"\n| held out | places | floor chosen on the other folds' other blocks | "
+          f"Gaussian+SPF (m) | GMM+GSF (m) | fixes (m) | at floor {max(floors)}: "
+          "Gaussian+SPF / GMM+GSF |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---|")
+    for r in rows:
+        print(f"| {r['fold']} | {r['places']} | {r['floor']} | {r['gaussian+spf']:.2f} | "
+              f"{r['gmm+gsf']:.2f} | {r['fixes']:.2f} | {r['at_24']['gaussian+spf']:.2f} / "
+              f"{r['at_24']['gmm+gsf']:.2f} |")  # fmt: skip
+    return {"blocks": rows}
+
+
+def _mean_error(e: dict[str, Any], block: tuple[int, int], inside: bool) -> float:
+    """The two model filters' mean per-frame error summed, over the frames inside (or
+    outside) ``block`` (scored frames only)."""
+    idx = np.arange(len(e["fixes"]))
+    sel = ((idx >= block[0]) & (idx < block[1])) == inside
+    return float(sum(np.nanmean(e[m][sel]) for m in MODEL_METHODS))
+
+
 def score(grid: dict[str, Any], floor: int) -> float:
     return float(sum(grid[str(floor)][m]["d_err_m"] for m in MODEL_METHODS))
 
@@ -61,6 +134,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("folds", nargs="+", help="BUNDLE:QUERY")
     p.add_argument("--floors", default="24,22,20,18,16,14,12,10")
+    p.add_argument("--place-blocks", type=int, default=0,
+                   help="also leave blocks of this many places out (0: off)")  # fmt: skip
     p.add_argument("--out", type=Path)
     args = p.parse_args()
     floors = [int(f) for f in args.floors.split(",")]
@@ -98,9 +173,13 @@ def main() -> None:
     default = min(floors, key=lambda f: (total[f], -f))
     print(f"\ndefault (lowest score over all folds): {default}; "
           + ", ".join(f"{f}: {s:.3f}" for f, s in total.items()))  # fmt: skip
+    blocks: dict[str, Any] = {}
+    if args.place_blocks > 0:
+        specs = [(Path(s.rsplit(":", 1)[0]), s.rsplit(":", 1)[1]) for s in args.folds]
+        blocks = place_block_cv(specs, floors, args.place_blocks)
     if args.out is not None:
         args.out.write_text(json.dumps({"folds": folds, "choices": choices, "default": default,
-                                        "total": total}, indent=1))  # fmt: skip
+                                        "total": total, **blocks}, indent=1))  # fmt: skip
 
 
 if __name__ == "__main__":
