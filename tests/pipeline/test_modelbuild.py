@@ -111,6 +111,8 @@ def test_evaluate_filters_cli_prints_the_four_methods(tiny: Path, tmp_path: Path
     # the default is what a session gets: the motion preset's product defaults
     settings = methods["settings"]
     assert settings["mode"] == "product" and settings["preset"] in ("car", "pedestrian")
+    # the fixes below the localizer's floor the product mode fused (weak fixes)
+    assert 0 <= methods["measurement"]["weak_fixes"] <= methods["measurement"]["n_frames"]
     assert settings == {"mode": "product", "preset": settings["preset"],
                         **_product(settings["preset"])}  # fmt: skip
 
