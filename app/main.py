@@ -7,7 +7,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import Depends, FastAPI
+from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
@@ -15,7 +15,7 @@ from app import __version__
 from app.api.errors import install_error_handlers
 from app.api.metrics import Metrics, install_metrics
 from app.api.openapi import complete_openapi
-from app.api.query_params import reject_unknown_query
+from app.api.query_params import QueryCheckedRoute
 from app.api.ratelimit import Limit, RateLimiter, RateLimitMiddleware
 from app.api.routes import (
     admin,
@@ -34,7 +34,7 @@ from app.config import Settings, get_settings
 from app.domain.imageio import ImageLimits
 from app.services.localizer import LocalizerConfig
 from app.services.rebuild import JobManager, cli_command, map_scope
-from app.services.runtime import MapRuntime
+from app.services.runtime import MapRuntime, settle_heap
 from app.services.sessions import SessionDefaults, SessionService
 from app.storage.jobs import make_job_store
 from app.storage.session_feed import make_session_feed
@@ -69,6 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             cli_command(runtime.root, settings.dask_scheduler),
             lambda result: runtime.adopt_rebuild(result.get("version")),
         )
+        settle_heap()  # the map loaded: out of the full collections' way
         try:
             yield
         finally:
@@ -78,8 +79,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store.close()
             feed.close()
 
-    app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan,
-                  dependencies=[Depends(reject_unknown_query)])  # fmt: skip
+    app = FastAPI(title="credloc", version=__version__, description=DESCRIPTION, lifespan=lifespan)
+    app.router.route_class = QueryCheckedRoute  # routes added on the app (the console's)
     app.state.settings = settings
     app.state.runtime = None
     app.state.metrics = Metrics()

@@ -18,6 +18,7 @@ from app.api.idempotency import (
     fix_idempotency,
     frame_idempotency,
 )
+from app.api.query_params import QueryCheckedRoute
 from app.api.replies import IN_PROGRESS_409, HistoryOut, SessionOut, UpdateOut, error_responses
 from app.api.schemas import (
     MAX_ODOMETRY_STD,
@@ -33,9 +34,10 @@ from app.api.uploads import IMAGE_RULE, locate_checked, read_image, require_mult
 from app.domain.filters import Odometry
 from app.domain.types import Gaussian, GaussianMixture, Measurement
 from app.services.fixes import DEFAULT_LEVELS
+from app.services.sessions import SessionService
 from app.storage.sessions import Committed, Idempotency, SessionRecord
 
-router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"], route_class=QueryCheckedRoute)
 
 
 def session_out(record: SessionRecord) -> dict[str, Any]:
@@ -151,12 +153,14 @@ def reply_of(done: Committed, request: Request, response: Response | None) -> di
 async def post_fix(
     session_id: str,
     fix: FixIn,
-    sessions: SessionsDep,
     request: Request,
     response: Response,
     idempotency_key: IdempotencyKeyHeader = None,
 ) -> Any:
     """Fuse a fix computed elsewhere (position + covariance and/or mixture)."""
+    # the busiest route: the service read here, not through SessionsDep (each dependency
+    # is a sub-solve of FastAPI's per request)
+    sessions: SessionService = request.app.state.sessions
     m = measurement_of(fix)
     odo = odometry_of(fix.odometry, fix.timestamp)
     fix_info = {"kind": "client", "position": {"x": fix.position.x, "y": fix.position.y}}
