@@ -43,6 +43,7 @@ from app.domain.error_model.support import (
     DEFAULT_OFFSET_SPREAD_M,
     DEFAULT_SUPPORT_LEVEL,
     DEFAULT_VOTE_WEIGHT,
+    DEFAULT_WINNER_SHARE,
 )
 from app.pipeline.modelbuild import Workspace, fit_condition_classifier, fit_models
 from app.pipeline.support import RunSupport, run_support, served_scores
@@ -80,7 +81,9 @@ def fold_row(
     config: ErrorModelConfig,
     levels: Sequence[float],
     alphas: Sequence[float | None] = (DEFAULT_INLIER_ALPHA,),
-    widenings: Sequence[tuple[float, float]] = ((DEFAULT_VOTE_WEIGHT, DEFAULT_OFFSET_SPREAD_M),),
+    widenings: Sequence[tuple[float, float, float]] = (
+        (DEFAULT_VOTE_WEIGHT, DEFAULT_OFFSET_SPREAD_M, DEFAULT_WINNER_SHARE),
+    ),
 ) -> list[dict[str, Any]]:
     models, clf = _fitted(ws, tuple(rest), config)
     recs = ws.heldout_records(held, rest, clf, from_pairs=True)
@@ -91,12 +94,12 @@ def fold_row(
         sup0 = run_support(models, pairs, ws.conditions, recs.query_condition.tolist(), level,
                            alpha)  # fmt: skip
         memo: dict[tuple[object, ...], Any] = {}
-        for vote_weight, spread in widenings:
-            sup = RunSupport(tuple(replace(s, vote_weight=vote_weight, offset_spread_m=spread)
-                                   for s in sup0.supports))  # fmt: skip
+        for vote_weight, spread, keep in widenings:
+            sup = RunSupport(tuple(replace(s, vote_weight=vote_weight, offset_spread_m=spread,
+                                           winner_share=keep) for s in sup0.supports))  # fmt: skip
             out.append(_row(ws, held, rest, models, recs, bases, sup, memo,
                             {"level": level, "alpha": alpha, "vote_weight": vote_weight,
-                             "offset_spread_m": spread}))  # fmt: skip
+                             "offset_spread_m": spread, "winner_share": keep}))  # fmt: skip
     return out
 
 
@@ -176,6 +179,12 @@ KINDS = ("gaussian", "gmm")
 MAX_RATIO, MIN_COVERAGE = 2.0, 0.80  # the issue's targets for the widening
 
 
+def design(row: dict[str, Any]) -> tuple[float, float, float]:
+    """(vote weight, offset spread m, winner share) of a row (rows from before the winner
+    share: 0)."""
+    return (row["vote_weight"], row["offset_spread_m"], row.get("winner_share", 0.0))
+
+
 def widening_summary(rows: Sequence[dict[str, Any]], folds: Sequence[str]) -> tuple[float, float]:
     """(max flagged-fix ratio over ``folds`` and both models, min coverage at 0.95 of the
     no-partner ones among them, both models) for rows of one widening."""
@@ -185,16 +194,18 @@ def widening_summary(rows: Sequence[dict[str, Any]], folds: Sequence[str]) -> tu
     return max(ratios, default=1.0), min(covs, default=1.0)
 
 
-def choose_widening(rows: Sequence[dict[str, Any]], folds: Sequence[str]) -> tuple[float, float]:
-    """The (vote weight, offset spread) the ``folds`` choose, a rule fixed before any run:
+def choose_widening(
+    rows: Sequence[dict[str, Any]], folds: Sequence[str]
+) -> tuple[float, float, float]:
+    """The (vote weight, offset spread, winner share) the ``folds`` choose, a rule fixed before any run:
     of the widenings whose no-partner folds reach coverage >= 0.80 at 0.95 (both models),
     the one whose flagged fixes widen least (the largest median ratio over the folds);
     the ratio <= 2 target is reported, not traded for coverage. If none reaches 0.80: the
     highest coverage. Ties: the smaller parameters."""
-    grid = sorted({(r["vote_weight"], r["offset_spread_m"]) for r in rows})
+    grid = sorted({design(r) for r in rows})
     scored = []
     for w in grid:
-        mine = [r for r in rows if (r["vote_weight"], r["offset_spread_m"]) == w]
+        mine = [r for r in rows if design(r) == w]
         top, low = widening_summary(mine, folds)
         scored.append((w, top, low))
     ok = [x for x in scored if x[2] >= MIN_COVERAGE]
@@ -218,18 +229,21 @@ def main() -> None:
                    help="the widening's vote weights to sweep (crossed with --offset-spreads)")  # fmt: skip
     p.add_argument("--offset-spreads", default=f"{DEFAULT_OFFSET_SPREAD_M:g}",
                    help="the widening's pair-offset spreads (m) to sweep")  # fmt: skip
+    p.add_argument("--winner-shares", default=f"{DEFAULT_WINNER_SHARE:g}",
+                   help="the inlier-flagged fix's own cell's kept shares to sweep")  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the rows here too")
     p.add_argument("--from-json", type=Path, default=None,
                    help="print the tables of the rows an earlier --json run wrote")  # fmt: skip
     p.add_argument("--show", default=None,
-                   help="the widening 'vote_weight,spread' whose full table is printed")  # fmt: skip
+                   help="the widening 'vote_weight,spread,winner_share' whose table is printed")  # fmt: skip
     args = p.parse_args()
-    widenings = [(float(k), float(h)) for k in args.vote_weights.split(",")
-                 for h in args.offset_spreads.split(",")]  # fmt: skip
-    shown = (DEFAULT_VOTE_WEIGHT, DEFAULT_OFFSET_SPREAD_M)
+    widenings = [(float(k), float(h), float(w)) for k in args.vote_weights.split(",")
+                 for h in args.offset_spreads.split(",")
+                 for w in args.winner_shares.split(",")]  # fmt: skip
+    shown = (DEFAULT_VOTE_WEIGHT, DEFAULT_OFFSET_SPREAD_M, DEFAULT_WINNER_SHARE)
     if args.show:
-        k, h = (float(v) for v in args.show.split(","))
-        shown = (k, h)
+        k, h, w = (float(v) for v in args.show.split(","))
+        shown = (k, h, w)
     if shown not in widenings:
         shown = widenings[0]
     queries = [q for q in args.queries.split(",") if q]
@@ -253,14 +267,14 @@ def main() -> None:
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1))
     swept = rows
-    rows = [r for r in rows if (r["vote_weight"], r["offset_spread_m"]) == shown]
+    rows = [r for r in rows if design(r) == shown]
     head = ("| held out | partner left | fixes | flagged % | Gaussian cov 0.95 (unwidened -> "
             "served) | GMM cov 0.95 | Gaussian flagged 95 % bound m | GMM flagged 95 % "
             "region radius m | Gaussian all fixes' 95 % bound m |")  # fmt: skip
     for level, alpha in itertools.product(levels, alphas):
         mine = [r for r in rows if r["level"] == level and r["alpha"] == alpha]
         print(f"\nlevel {level:g}, inlier alpha {alpha}, vote weight {shown[0]:g}, offset "
-              f"spread {shown[1]:g} m\n\n{head}\n|" + "---|" * 9)  # fmt: skip
+              f"spread {shown[1]:g} m, winner share {shown[2]:g}\n\n{head}\n|" + "---|" * 9)  # fmt: skip
         for r in mine:
             print(_fmt(r))
         sel = [r for r in mine if r["traversal"] in database]
@@ -304,7 +318,7 @@ def _print_widenings(
 ) -> None:
     """The trade-off curve over the widenings and their leave-one-fold-out choice."""
     rows = [r for r in rows if r["level"] == level and r["alpha"] == alpha]
-    grid = sorted({(r["vote_weight"], r["offset_spread_m"]) for r in rows})
+    grid = sorted({design(r) for r in rows})
     no = [t for t in database if any(r["traversal"] == t and r["partner"] is False for r in rows)]
 
     def pair(x: float | None, y: float | None, f: str = ".2f") -> str:
@@ -315,11 +329,10 @@ def _print_widenings(
           "widened / unwidened, Gaussian / GMM; the partner folds' and the drives' largest "
           "such ratio\n")  # fmt: skip
     cols = " | ".join(f"{t} coverage | {t} ratio" for t in no)
-    print(f"| vote weight | offset spread m | {cols} | partner folds: max ratio | "
-          "drives: max ratio | drives: median ratio |\n|" + "---|" * (4 + 2 * len(no) + 1))  # fmt: skip
+    print(f"| vote weight | offset spread m | winner share | {cols} | partner folds: max ratio | "
+          "drives: max ratio | drives: median ratio |\n|" + "---|" * (6 + 2 * len(no)))  # fmt: skip
     for w in grid:
-        mine = {r["traversal"]: r for r in rows
-                if (r["vote_weight"], r["offset_spread_m"]) == w}  # fmt: skip
+        mine = {r["traversal"]: r for r in rows if design(r) == w}
         cells = []
         for t in no:
             r = mine[t]
@@ -333,15 +346,14 @@ def _print_widenings(
             g, m = (float(f(v[k])) if v[k] else None for k in KINDS)
             return pair(g, m)
 
-        print(f"| {w[0]:g} | {w[1]:g} | " + " | ".join(cells)
+        print(f"| {w[0]:g} | {w[1]:g} | {w[2]:g} | " + " | ".join(cells)
               + f" | {top(yes)} | {top(queries)} | {top(queries, np.median)} |")  # fmt: skip
     print("\nleave-one-fold-out choice of the widening (choose_widening): | held-out fold | "
-          "(vote weight, spread m) the other 8 choose | its coverage at 0.95 Gaussian / GMM "
+          "(vote weight, spread m, winner share) the other 8 choose | its coverage at 0.95 Gaussian / GMM "
           "| its ratio Gaussian / GMM |")  # fmt: skip
     for held in database:
         w = choose_widening(rows, [t for t in database if t != held])
-        r = next(r for r in rows if r["traversal"] == held
-                 and (r["vote_weight"], r["offset_spread_m"]) == w)  # fmt: skip
+        r = next(r for r in rows if r["traversal"] == held and design(r) == w)
         print(
             f"| {held} | {w} | {pair(r['gaussian']['cov95'], r['gmm']['cov95'], '.3f')} "
             f"| {pair(ratio(r, 'gaussian'), ratio(r, 'gmm'))} |"

@@ -131,8 +131,9 @@ def served_scores(
     for row in np.flatnonzero(flags):
         s = support.supports[row]
         by = (s.widened_by or "").split("+")
+        pairs = "pair_offsets" in by
         key = (kind, int(row), s.vote_weight if "votes" in by else None,
-               s.offset_spread_m if "pair_offsets" in by else None)  # fmt: skip
+               s.offset_spread_m if pairs else None, s.winner_share if pairs else None)  # fmt: skip
         if memo is not None and key in memo:
             inside, radius = memo[key]
         else:

@@ -38,10 +38,11 @@ the Gaussian's bound at c is the larger of the mixture's c-quantile of ||delta||
 the unwidened bound (the union of the two discs), the GMM's region at c the widened
 mixture's density contour low enough to hold both its own c-HDR and the whole
 unwidened region; either still holds at least c of the mixture. A supported fix is
-returned unchanged. The two design parameters, ``vote_weight`` (how much a vote counts
-against the winner) and ``offset_spread_m`` (below), trade the flagged fixes' width
-against the coverage where the map lacks the kind; they are chosen leave-one-fold-out
-by ``bench/support_flag.py`` (:data:`DEFAULT_VOTE_WEIGHT`, :data:`DEFAULT_OFFSET_SPREAD_M`).
+returned unchanged. The three design parameters, ``vote_weight`` (how much a vote
+counts against the winner), ``offset_spread_m`` and ``winner_share`` (below), trade the
+flagged fixes' width against the coverage where the map lacks the kind; they are chosen
+leave-one-fold-out by ``bench/support_flag.py`` (:data:`DEFAULT_VOTE_WEIGHT`,
+:data:`DEFAULT_OFFSET_SPREAD_M`, :data:`DEFAULT_WINNER_SHARE`).
 The folds chose vote weight 0: a fix flagged by the votes alone is flagged (the client
 may ask ``no_fix``) but answered as unflagged; the inlier cue's fixes are widened.
 
@@ -70,8 +71,9 @@ distribution, stored as quantiles; a fix with too few inliers for its cell's kin
 like the pairs that match that poorly, mostly across a lane, not the same-kind pairs
 near zero; with no quantiles stored each pair counts once); each stored pair's offset
 is one draw of its kind's, so its scatter is widened by ``offset_spread_m`` (sd, m,
-isotropic: how far a new pair's offset lies from a stored one). Disagreeing votes, when
-there are any, keep their shares as above.
+isotropic: how far a new pair's offset lies from a stored one), and the cell keeps
+``winner_share`` of the fix's weight (the flag may be a false one: 0 would give the
+pairs all of it). Disagreeing votes, when there are any, keep their shares as above.
 """
 
 from __future__ import annotations
@@ -110,13 +112,19 @@ WIDEN_HDR_SAMPLES = 20_000  # draws behind a widened GMM's regions
 #: the widening's two design parameters (module doc, "Widening"), the choice of the
 #: leave-one-fold-out rule (``bench.support_flag.choose_widening``) over the fleet
 #: bundle's 9 folds from vote weights 0 / 0.5 / 1 x spreads 0 / 1 / 2 m (``bench/
-#: support_flag.py --vote-weights 0,0.5,1 --offset-spreads 0,1,2``; docs/error_models.md):
-#: all nine choose (0, 1 m), and each fold's other eight choose it too, but night_2's
-#: (whose eight have no fold that the spread changes: (0, 0)). A vote weight above 0 buys
-#: no coverage on the no-partner folds (their cells already hold 0.99 at 0.95 there) and
-#: widens the flags on partner folds 3-6x, so the votes flag without widening
+#: support_flag.py --vote-weights 0,0.5,1 --offset-spreads 0,1,2``, then ``--winner-shares``
+#: below; docs/error_models.md): all nine choose (0, 1 m, 0.5), and each fold's other
+#: eight choose it too, but night_2's (whose eight have no fold that the spread or the
+#: share changes: (0, 0, 0)). A vote weight above 0 buys no coverage on the no-partner
+#: folds (their cells already hold 0.99 at 0.95 there) and widens the flags on partner
+#: folds 3-6x, so the votes flag without widening
 DEFAULT_VOTE_WEIGHT = 0.0
 DEFAULT_OFFSET_SPREAD_M = 1.0
+#: the share of an inlier-flagged fix's weight its own cell keeps (the rest goes to the
+#: map's pairs): the same rule over 0 / 0.25 / 0.5 / 0.75 at (0, 1 m) (``--winner-shares``)
+#: picks 0.5 in 8 folds and over all nine (night_2's eight: 0, nothing else they hold
+#: moves with it); 0.75 leaves night_2 at 0.78 (Gaussian)
+DEFAULT_WINNER_SHARE = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -288,6 +296,7 @@ class Support:
     # against the winner, and the sd (m) a new pair's offset has about a stored one
     vote_weight: float = DEFAULT_VOTE_WEIGHT
     offset_spread_m: float = DEFAULT_OFFSET_SPREAD_M
+    winner_share: float = DEFAULT_WINNER_SHARE
 
     @property
     def disagree_probability(self) -> float:
@@ -442,8 +451,9 @@ def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray,
     """(winner's weight, [(weight, error mean (2,), covariance (2, 2))]) of the widening.
 
     The winner counts once and each vote ``vote_weight`` times its right-place chance;
-    the pair-offset widening gives the winner's share to the map's pairs, each pair's
-    scatter widened by ``offset_spread_m`` (a new pair's offset about a stored one).
+    the pair-offset widening gives all but ``winner_share`` of the winner's weight to the
+    map's pairs, each pair's scatter widened by ``offset_spread_m`` (a new pair's offset
+    about a stored one).
     Alternatives of zero weight are left out."""
     by = (support.widened_by or "").split("+")
     w0: float = 1.0
@@ -462,9 +472,10 @@ def alternatives(support: Support) -> tuple[float, list[tuple[float, FloatArray,
         if pw is None or len(pw) != len(means):
             pw = np.full(len(means), 1.0 / len(means))
         extra = float(support.offset_spread_m) ** 2 * np.eye(2)
-        alts += [(w0 * float(p), m, c + extra) for p, m, c in zip(pw, means, covs, strict=True)
-                 if p > 0]  # fmt: skip
-        w0 = 0.0
+        keep = min(max(float(support.winner_share), 0.0), 1.0)
+        alts += [(w0 * (1.0 - keep) * float(p), m, c + extra)
+                 for p, m, c in zip(pw, means, covs, strict=True) if p > 0]  # fmt: skip
+        w0 *= keep
     return w0, alts
 
 

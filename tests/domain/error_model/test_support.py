@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from app.domain.error_model.config import ErrorModelConfig
 from app.domain.error_model.fit import fit_error_models, pair_offsets
 from app.domain.error_model.records import ErrorRecords
 from app.domain.error_model.support import (
+    DEFAULT_WINNER_SHARE,
     EXTRAPOLATED,
     SUPPORTED,
     TraversalFix,
@@ -183,8 +186,9 @@ def test_votes_and_the_inlier_cue_together_keep_the_votes_shares() -> None:
     s = assess_support(WINNER, others, inliers=weak, offsets=LANES, vote_weight=1.0)
     assert s.widened_by == "votes+pair_offsets"
     w0, alts = alternatives(s)
-    assert w0 == 0.0 and len(alts) == 2 + 3
-    assert sum(w for w, _, _ in alts) == pytest.approx(1.0)
+    # the winner's third: half kept (DEFAULT_WINNER_SHARE), half to the three pairs
+    assert w0 == pytest.approx(DEFAULT_WINNER_SHARE / 3) and len(alts) == 2 + 3
+    assert w0 + sum(w for w, _, _ in alts) == pytest.approx(1.0)
     assert [w for w, _, _ in alts[:2]] == pytest.approx([1 / 3, 1 / 3])  # each vote once
 
 
@@ -290,9 +294,14 @@ def test_a_fix_with_few_inliers_is_widened_toward_the_pairs_that_match_as_poorly
     offsets = pair_offsets_of(data)
     s = assess_support(WINNER, [], inliers=weak, offsets=offsets, offset_weights=w_low)
     w0, alts = alternatives(s)
-    assert w0 == 0.0 and len(alts) == 1 and alts[0][1] == pytest.approx([0.0, 4.5], abs=0.1)
+    assert w0 == pytest.approx(DEFAULT_WINNER_SHARE) and len(alts) == 1
+    assert alts[0][0] == pytest.approx(1 - DEFAULT_WINNER_SHARE)
+    assert alts[0][1] == pytest.approx([0.0, 4.5], abs=0.1)
     even = assess_support(WINNER, [], inliers=weak, offsets=offsets)
-    assert [w for w, _, _ in alternatives(even)[1]] == pytest.approx([0.5, 0.5])
+    half = (1 - DEFAULT_WINNER_SHARE) / 2
+    assert [w for w, _, _ in alternatives(even)[1]] == pytest.approx([half, half])
+    # the cell's kept share is a parameter: 0 gives it all to the pairs
+    assert alternatives(replace(s, winner_share=0.0))[0] == 0.0
 
 
 # -- a widening never narrows: random supports -----------------------------------------
@@ -314,6 +323,7 @@ def _random_support(rng: np.random.Generator, weak: object, kind: int) -> object
                        offsets=(means, covs), offset_weights=rng.dirichlet(np.ones(p)),
                        vote_weight=float(rng.choice([0.25, 1.0, 3.0])),
                        offset_spread_m=float(rng.choice([0.0, 0.5])))  # fmt: skip
+    s = replace(s, winner_share=float(rng.choice([0.0, 0.5])))
     assert isinstance(s, Support)
     return s
 
