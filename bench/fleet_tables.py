@@ -31,6 +31,12 @@ METHODS = {
 LEVELS = ("0.68", "0.95", "0.997")
 
 
+def _pct(level: str, v: float) -> str:
+    """A credibility or band edge in %: two decimals at 99.7 %, where the band is a few
+    tenths of a point wide and one decimal would print 99.97 and 99.96 both as 100.0."""
+    return f"{100 * v:.2f}" if level == "0.997" else f"{100 * v:.1f}"
+
+
 def filters_table(across: dict[str, Any]) -> str:
     head = ("| drives | method | d_err m [per-drive min-max] | credibility 68 / 95 / 99.7 % "
             "| perfect filter's band 68 / 95 / 99.7 % | inside the band |")  # fmt: skip
@@ -45,8 +51,8 @@ def filters_table(across: dict[str, Any]) -> str:
             per = f["d_err_per_drive_m"]
             lines.append(
                 f"| {g} ({f['drives']}) | {name} | {f['d_err_m']:.2f} [{min(per):.2f}-{max(per):.2f}] "
-                f"| {' / '.join(f'{100 * cred[c]:.1f}' for c in LEVELS)} "
-                f"| {' / '.join(f'{100 * band[c][0]:.0f}-{100 * band[c][1]:.0f}' for c in LEVELS)} "
+                f"| {' / '.join(_pct(c, cred[c]) for c in LEVELS)} "
+                f"| {' / '.join(f'{_pct(c, band[c][0])}-{_pct(c, band[c][1])}' for c in LEVELS)} "
                 f"| {' / '.join('yes' if x else '**no**' for x in inside)} |"
             )
     return "\n".join(lines) + "\n"
