@@ -24,6 +24,7 @@ from app.domain.error_model.support import (
     widen_gaussian,
     widen_gmm,
 )
+from app.domain.error_model.traversal import TraversalErrorModel
 
 TIGHT = 0.25 * np.eye(2)  # a fix known to +-0.5 m
 
@@ -124,17 +125,24 @@ def _cell_records(n: int, lo: int, hi: int, seed: int = 0) -> ErrorRecords:
 LANES = (np.array([[0.0, 0.0], [0.0, 4.5], [0.0, -4.5]]), np.stack([0.3 * np.eye(2)] * 3))
 
 
-def test_the_cell_stores_its_inliers_and_judges_a_fix_by_them() -> None:
-    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
-    group = model.group_for("night")
+@pytest.fixture(scope="module")
+def night_model() -> TraversalErrorModel:
+    """One night cell of 3,000 fixes at n_kpm 200-400: the inlier cue's reference."""
+    return fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
+
+
+def test_the_cell_stores_its_inliers_and_judges_a_fix_by_them(
+    night_model: TraversalErrorModel,
+) -> None:
+    group = night_model.group_for("night")
     assert group == "same_condition"
-    mid = inlier_evidence(model.data, group, 300)
-    low = inlier_evidence(model.data, group, 90)
+    mid = inlier_evidence(night_model.data, group, 300)
+    low = inlier_evidence(night_model.data, group, 90)
     assert mid is not None and low is not None
     assert mid.share == pytest.approx(0.5, abs=0.03) and not mid.below
     assert low.share == 0.0 and low.below and low.n_records == 3000 and low.n_pairs == 1
     # a cell without records of its own (no cross-condition fix was ever won) is not judged
-    cross = inlier_evidence(model.data, model.group_for("sunny"), 90)
+    cross = inlier_evidence(night_model.data, night_model.group_for("sunny"), 90)
     assert cross is not None and not cross.judged and not cross.below
     assert inlier_evidence({}, group, 90) is None  # a file from before the cue
 
@@ -151,11 +159,11 @@ def test_fixes_of_the_cells_kind_are_flagged_at_rate_alpha() -> None:
 
 def test_too_few_inliers_with_no_vote_is_flagged_and_widened_by_the_pairs(
     answers: tuple[Uncertainty, Uncertainty],
+    night_model: TraversalErrorModel,
 ) -> None:
     g, m = answers
-    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
-    weak = inlier_evidence(model.data, "same_condition", 90)
-    strong = inlier_evidence(model.data, "same_condition", 300)
+    weak = inlier_evidence(night_model.data, "same_condition", 90)
+    strong = inlier_evidence(night_model.data, "same_condition", 300)
     flagged = assess_support(WINNER, [], inliers=weak, offsets=LANES)
     supported = assess_support(WINNER, [], inliers=strong, offsets=LANES)
     assert flagged.status == EXTRAPOLATED and flagged.widened_by == "pair_offsets"
@@ -179,9 +187,10 @@ def test_too_few_inliers_with_no_vote_is_flagged_and_widened_by_the_pairs(
     assert not inside_widened(lane_error, g, m)["gmm"][i95]
 
 
-def test_votes_and_the_inlier_cue_together_keep_the_votes_shares() -> None:
-    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
-    weak = inlier_evidence(model.data, "same_condition", 90)
+def test_votes_and_the_inlier_cue_together_keep_the_votes_shares(
+    night_model: TraversalErrorModel,
+) -> None:
+    weak = inlier_evidence(night_model.data, "same_condition", 90)
     others = [fix("sunny_1", "sunny", (0.0, -4.5)), fix("snow_1", "snow", (0.2, -4.4))]
     s = assess_support(WINNER, others, inliers=weak, offsets=LANES, vote_weight=1.0)
     assert s.widened_by == "votes+pair_offsets"
@@ -267,7 +276,9 @@ def test_a_vote_widens_by_its_right_place_share() -> None:
     assert w0 == pytest.approx(1.0 - (1 + r) / (2 + r))
 
 
-def test_a_fix_with_few_inliers_is_widened_toward_the_pairs_that_match_as_poorly() -> None:
+def test_a_fix_with_few_inliers_is_widened_toward_the_pairs_that_match_as_poorly(
+    night_model: TraversalErrorModel,
+) -> None:
     from app.domain.error_model.support import pair_offset_weights
 
     rng = np.random.default_rng(3)
@@ -289,8 +300,7 @@ def test_a_fix_with_few_inliers_is_widened_toward_the_pairs_that_match_as_poorly
     old = {"pair_offsets": [{k: v for k, v in r.items() if k != "n_kpm_quantiles"}
                             for r in data["pair_offsets"]]}  # fmt: skip
     assert pair_offset_weights(old, 90) is None and pair_offset_weights(data, 5000) is None
-    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
-    weak = inlier_evidence(model.data, "same_condition", 90)
+    weak = inlier_evidence(night_model.data, "same_condition", 90)
     offsets = pair_offsets_of(data)
     s = assess_support(WINNER, [], inliers=weak, offsets=offsets, offset_weights=w_low)
     w0, alts = alternatives(s)
@@ -330,13 +340,13 @@ def _random_support(rng: np.random.Generator, weak: object, kind: int) -> object
 
 def test_a_widened_region_contains_the_unwidened_one_over_many_random_supports(
     answers: tuple[Uncertainty, Uncertainty],
+    night_model: TraversalErrorModel,
 ) -> None:
     from app.domain.error_model.contours import mixture_logpdf, sample_with_log_density
     from app.domain.error_model.support import Support
 
     g, m = answers
-    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
-    weak = inlier_evidence(model.data, "same_condition", 90)
+    weak = inlier_evidence(night_model.data, "same_condition", 90)
     rng = np.random.default_rng(7)
     assert g.bounds is not None and m.log_thresholds is not None and m.radial_bounds is not None
     pts, lp = sample_with_log_density(m.mixture, 4000, seed=99)  # fresh draws, not the fit's
@@ -368,15 +378,16 @@ def test_a_widened_region_contains_the_unwidened_one_over_many_random_supports(
     assert escaped <= 1e-3 * inside_total
 
 
-def test_the_widenings_parameters_scale_the_votes_and_spread_the_pairs() -> None:
+def test_the_widenings_parameters_scale_the_votes_and_spread_the_pairs(
+    night_model: TraversalErrorModel,
+) -> None:
     lane = TraversalFix("sunny_1", "sunny", np.array([0.1, -4.5]), 25, TIGHT)
     s = assess_support(WINNER, [lane], offsets=LANES, vote_weight=0.5)
     w0, alts = alternatives(s)
     assert [w for w, _, _ in alts] == pytest.approx([0.5 / 1.5]) and w0 == pytest.approx(2 / 3)
     none = assess_support(WINNER, [lane], offsets=LANES, vote_weight=0.0)
     assert none.extrapolated and alternatives(none) == (1.0, [])  # flagged, not widened
-    model = fit_error_models(_cell_records(3000, 200, 400), ErrorModelConfig())["night_1"]
-    weak = inlier_evidence(model.data, "same_condition", 90)
+    weak = inlier_evidence(night_model.data, "same_condition", 90)
     spread = assess_support(WINNER, [], inliers=weak, offsets=LANES, offset_spread_m=1.0)
     _, alts = alternatives(spread)
     assert np.stack([c for _, _, c in alts]) == pytest.approx(LANES[1] + np.eye(2))
