@@ -9,6 +9,7 @@ region is the chi-square ellipse, which the tests use as the oracle.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import overload
 
 import numpy as np
 import numpy.typing as npt
@@ -45,11 +46,24 @@ def mixture_logpdf(mixture: GaussianMixture, points: FloatArray) -> FloatArray:
     """log p(points) of the mixture: (m,) for points (m, n)."""
     with np.errstate(divide="ignore"):
         log_w = np.log(mixture.weights)
-    x = component_logpdf(mixture, points) + log_w[None, :]
-    top = x.max(axis=1)
+    return log_sum_exp(component_logpdf(mixture, points) + log_w[None, :], axis=1)
+
+
+@overload
+def log_sum_exp(a: npt.ArrayLike) -> float: ...
+@overload
+def log_sum_exp(a: npt.ArrayLike, axis: int) -> FloatArray: ...
+def log_sum_exp(a: npt.ArrayLike, axis: int | None = None) -> float | FloatArray:
+    """log(sum(exp(a))) over ``axis`` (all of ``a`` when None: a float), shifted by the
+    largest term so nothing overflows; a slice of only -inf gives -inf. The one
+    log-sum-exp of the domain (mixture densities here, the filters' evidences), without
+    scipy's per-call overhead."""
+    x = np.asarray(a, dtype=np.float64)
+    top = np.max(x, axis=axis, keepdims=True)
     top = np.where(np.isfinite(top), top, 0.0)
-    with np.errstate(divide="ignore"):  # log-sum-exp, without scipy's per-call overhead
-        return np.asarray(top + np.log(np.exp(x - top[:, None]).sum(axis=1)))
+    with np.errstate(divide="ignore"):
+        out = np.squeeze(top, axis=axis) + np.log(np.sum(np.exp(x - top), axis=axis))
+    return float(out) if axis is None else np.asarray(out)
 
 
 def sample_mixture(mixture: GaussianMixture, n: int, rng: np.random.Generator) -> FloatArray:

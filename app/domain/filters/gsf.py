@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from app.domain.error_model.contours import log_sum_exp
 from app.domain.filters.config import GsfConfig
 from app.domain.filters.credibility import position_marginal_mixture
 from app.domain.filters.integrity import gate_update, innovation_stats
@@ -28,7 +29,6 @@ from app.domain.filters.reduction import moment_match, prune, reduce_mixture
 from app.domain.filters.spf import (
     MeasurementFn,
     SigmaPointFilter,
-    log_sum_exp,
     restart_heading,
     start_heading,
     time_step,

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
+from app.domain.error_model.contours import log_sum_exp
 from app.domain.filters.config import SpfConfig
 from app.domain.filters.integrity import gate_update, innovation_stats
 from app.domain.filters.motion import (
@@ -455,12 +456,6 @@ def reverting_motion(
         return out
 
     return fx
-
-
-def log_sum_exp(a: FloatArray) -> float:
-    """log(sum(exp(a))) without overflow (shifted by the largest term)."""
-    top = float(np.max(a))
-    return top + float(np.log(np.sum(np.exp(a - top))))
 
 
 def two_component_posterior(both: Correction, eps: float) -> tuple[Correction, float]:
