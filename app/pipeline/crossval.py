@@ -363,9 +363,8 @@ WEAK_FORMAT_VERSION = 1
 
 def weak_path(cache_dir: Path, bundle: MapBundle, query: str, db: str, stride: int = 1) -> Path:
     """Where a pair run's weak candidates are cached (beside the pair run itself)."""
-    return pair_path(cache_dir, bundle, query, db, stride).with_name(
-        "weak__" + pair_path(cache_dir, bundle, query, db, stride).name.removeprefix("pair__")
-    )
+    pair = pair_path(cache_dir, bundle, query, db, stride)
+    return pair.with_name("weak__" + pair.name.removeprefix("pair__"))
 
 
 @dataclass(frozen=True)
